@@ -81,6 +81,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
 SEEDED_VARIANTS = ("direct", "roi", "roi_nl")
 #: Run order within a seed: the comparison first.
 ORDER = ("roi_nl", "roi", "direct", "roi_nl_sym", "roi_nl_6d")
+#: The paper's full model (its detector stage is the shared one of a ``shared_detector`` budget).
+FULL_MODEL = "roi_nl"
+DETECTOR_WEIGHTS = "detector_weights.pt"
 
 
 def _recipe_budget(recipe: Any, note: str) -> dict[str, Any]:
@@ -98,14 +101,25 @@ _GPU_MODEL = {
 #: benchmark's ``roi_nl`` at seed 0; ``cpu-long`` is for runs of hours in the background.
 BUDGETS: dict[str, dict[str, Any]] = {
     "smoke": _recipe_budget(QUICK_RECIPE, "smoke test only: a few iterations, numbers mean nothing"),
+    "smoke-long": {
+        **_recipe_budget(QUICK_RECIPE, "smoke test of cpu-long's schedule only: numbers mean nothing"),
+        "shared_detector": True,
+        "stages": [{"name": "detector", "trainable": "all", "iterations": 6, "pose_rois_per_image": 16},
+                   {"name": "pose", "trainable": "pose", "feature_cache": 2, "iterations": 4, "pose_gt_jitter": 8,
+                    "pose_rois_per_image": 32, "val_split": "test", "eval_every": 2}],
+    },
     "cpu": _recipe_budget(DEMO_RECIPE, "the tvpose demo's recipe: about 15 minutes per run on 2 CPU cores"),
     "cpu-long": {
-        **_recipe_budget(DEMO_RECIPE, "hours per run on 2 CPU cores: 4x the demo's pose stage, 2.5x its data"),
+        **_recipe_budget(DEMO_RECIPE, "about 1.5 hours per seed and 25 minutes per further variant on 2 CPU "
+                                      "cores: one detector per seed (2.4x the demo's), shared by the variants, "
+                                      "and 2.25x the demo's pose stage on cached features, 2.5x its data"),
         "train_images": 1200,
+        "shared_detector": True,
         "stages": [{"name": "detector", "trainable": "all", "iterations": 600, "pose_rois_per_image": 32,
                     "pose_gt_jitter": 4},
-                   {"name": "pose", "trainable": "pose", "iterations": 1200, "optimizer": "adamw", "lr": 1e-3,
-                    "warmup_iters": 20, "pose_gt_jitter": 32, "pose_rois_per_image": 128}],
+                   {"name": "pose", "trainable": "pose", "feature_cache": 1, "iterations": 900, "optimizer": "adamw",
+                    "lr": 1e-3, "warmup_iters": 20, "pose_gt_jitter": 32, "pose_rois_per_image": 128,
+                    "val_split": "test", "eval_every": 300}],
     },
     "gpu": {
         "train_images": 4000, "test_images": 200, "image_size": [320, 240],
@@ -178,7 +192,7 @@ def _stage_configs(suite: str, budget_name: str, seed: int, variant: str, work: 
     w, h = budget["image_size"]
     data = _data_root(work, suite, budget_name, seed)
     common: dict[str, Any] = {"split": "train", "val_split": None, "seed": seed, "device": device, "progress": False,
-                              "workers": 0, **budget["base"], **VARIANTS[variant]}
+                              "workers": 0, **budget["base"]}
     if SUITES[suite]["objects"] == "ycbv":
         if not (data / "models" / "models_info.json").exists():
             _ycbv_dataset(data, budget, seed)
@@ -189,13 +203,39 @@ def _stage_configs(suite: str, budget_name: str, seed: int, variant: str, work: 
                       synthetic_sampler=SUITES[suite]["sampler"])
     run_dir = _run_dir(work, suite, budget_name, seed, variant)
     configs, init = [], None
-    for stage in budget["stages"]:
+    for i, stage in enumerate(budget["stages"]):
         options = {k: v for k, v in stage.items() if k != "name"}
-        cfg = TrainConfig.from_dict({**common, **options, "output": str(run_dir / stage["name"]),
-                                     "init": str(init) if init else None})
+        values = {**common, **VARIANTS[variant], **options, "output": str(run_dir / stage["name"]),
+                  "init": str(init) if init else None}
+        if i == 0 and budget.get("shared_detector"):
+            # One detector per seed, trained with the full model's pose branch; the variants' pose
+            # branches start afresh on its weights (detector_weights.pt, written by run_one).
+            values = {**common, **VARIANTS[FULL_MODEL], **options,
+                      "output": str(_shared_detector_dir(work, suite, budget_name, seed))}
+        cfg = TrainConfig.from_dict(values)
         configs.append(cfg)
-        init = Path(cfg.output) / "checkpoint.pt"
+        init = Path(cfg.output) / (DETECTOR_WEIGHTS if i == 0 and budget.get("shared_detector") else "checkpoint.pt")
     return configs
+
+
+def _shared_detector_dir(work: Path, suite: str, budget: str, seed: int) -> Path:
+    return work / suite / budget / f"seed{seed}" / "shared_detector"
+
+
+def _write_detector_weights(checkpoint: Path) -> Path:
+    """The detector part of a checkpoint's weights as a plain state_dict (an ``init`` that any
+    variant's architecture accepts); written atomically beside the checkpoint."""
+    from torchvision_pose.engine.builders import _POSE_PREFIXES
+    from torchvision_pose.engine.checkpoint import load_checkpoint
+
+    path = checkpoint.parent / DETECTOR_WEIGHTS
+    if not path.exists():
+        state = load_checkpoint(checkpoint)["model"]
+        detector = {k: v for k, v in state.items() if isinstance(v, torch.Tensor) and not k.startswith(_POSE_PREFIXES)}
+        tmp = path.with_suffix(".pt.tmp")
+        torch.save(detector, tmp)
+        os.replace(tmp, path)
+    return path
 
 
 # ----------------------------------------------------------------------------------------- one run
@@ -252,6 +292,33 @@ def _evaluate(model: torch.nn.Module, dataset: Any, objects: Any, device: torch.
     return out
 
 
+def _shared_step_time(stage_dir: Path, measured: float | None) -> float | None:
+    """The shared stage's mean step time: ``measured`` by the run that trained it (kept in
+    ``step_time.json``), read back by the variants that find it finished."""
+    path = stage_dir / "step_time.json"
+    if measured is not None:
+        path.write_text(json.dumps({"mean_step_time_s": measured}) + "\n")
+        return measured
+    return json.loads(path.read_text())["mean_step_time_s"] if path.exists() else None
+
+
+def _val_curve(stage_dir: Path) -> list[dict[str, float]]:
+    """The stage's periodic evaluations (``eval_every``) from its ``metrics.csv``: step, median
+    rotation error (deg) and ADD AUC on the test split's detections."""
+    from torchvision_pose.engine.run_log import read_metrics_csv
+
+    path = stage_dir / "metrics.csv"
+    if not path.exists():
+        return []
+    wanted = {"val/median_rotation_error_deg": "median_rotation_error_deg", "val/auc_add": "auc_add",
+              "val/auc_adds": "auc_adds"}
+    points: dict[int, dict[str, float]] = {}
+    for row in read_metrics_csv(path):
+        if row["tag"] in wanted:
+            points.setdefault(int(row["step"]), {"step": int(row["step"])})[wanted[row["tag"]]] = float(row["value"])
+    return [points[k] for k in sorted(points)]
+
+
 def _finite(v: Any) -> Any:
     return float(v) if isinstance(v, (int, float)) and math.isfinite(v) else None
 
@@ -275,12 +342,18 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
     configs = _stage_configs(suite, budget, seed, variant, work, device)
     t0 = time.perf_counter()
     stages = []
-    for cfg in configs:
+    for i, cfg in enumerate(configs):
         if Path(cfg.output, "checkpoint.pt").exists():
             cfg = cfg.replace(resume="last")
         res = train(cfg)
+        step_time = _finite(res.mean_step_time_s)
+        if i == 0 and BUDGETS[budget].get("shared_detector"):
+            _write_detector_weights(Path(cfg.output) / "checkpoint.pt")
+            step_time = _shared_step_time(Path(cfg.output), step_time)
         stages.append({"name": Path(cfg.output).name, "trainable": cfg.trainable, "iterations": res.step,
-                       "mean_step_time_s": _finite(res.mean_step_time_s), "final_losses": res.losses})
+                       "mean_step_time_s": step_time, "final_losses": res.losses,
+                       "shared": i == 0 and bool(BUDGETS[budget].get("shared_detector")),
+                       "curve": _val_curve(Path(cfg.output))})
     train_seconds = sum((s["mean_step_time_s"] or 0.0) * s["iterations"] for s in stages)
     dev = resolve_device(device)
     model, objects, _ = load_trained_model(configs[-1].output + "/checkpoint.pt", device=dev)
@@ -407,13 +480,21 @@ def write_report(out: Path, results: list[dict[str, Any]], plan: list[tuple[int,
         "elapsed_seconds_this_invocation": time.perf_counter() - started,
     }
     out.mkdir(parents=True, exist_ok=True)
-    stem = "accuracy" if args.budget != "smoke" else "accuracy_smoke"
+    stem = _stem(args.budget)
     tmp = out / f"{stem}.json.tmp"
     tmp.write_text(json.dumps(doc, indent=1) + "\n")
     os.replace(tmp, out / f"{stem}.json")
     (out / f"{stem}.md").write_text(_markdown(doc))
     _plot(out / f"{stem}_curves.png", results)
     return doc
+
+
+def _stem(budget: str) -> str:
+    """Results file names: ``accuracy`` for the default budget, ``accuracy_smoke`` for the smoke
+    budgets, ``accuracy_<budget>`` for the others."""
+    if budget == "cpu":
+        return "accuracy"
+    return "accuracy_smoke" if budget.startswith("smoke") else f"accuracy_{budget.replace('-', '_')}"
 
 
 def _markdown(doc: dict[str, Any]) -> str:
@@ -449,6 +530,12 @@ def _markdown(doc: dict[str, Any]) -> str:
               "| stage | options |", "| --- | --- |"]
     for stage in budget["stages"]:
         lines.append(f"| {stage['name']} | `{json.dumps({k: v for k, v in stage.items() if k != 'name'})}` |")
+    if budget.get("shared_detector"):
+        lines += ["", f"The `{budget['stages'][0]['name']}` stage runs once per seed, with the full model's settings "
+                  f"(`{FULL_MODEL}`), and every variant's pose branch starts afresh on its detector weights (the "
+                  "same detector and features for all variants; the joint stage's pose loss shaped the backbone "
+                  "with the full model's pose codes). `feature_cache` stages train the pose branch on the "
+                  "frozen detector's cached features and jittered ground-truth boxes (docs/training.md)."]
     lines += ["", "Variant overrides: " + "; ".join(f"`{k}`: `{json.dumps(v)}`" for k, v in doc["variants"].items()),
               "", "## Runs", "", "| seed | variant | ADD AUC | ADD-S AUC | median rot. (deg) | train (min) |",
               "| ---: | --- | ---: | ---: | ---: | ---: |"]
@@ -459,8 +546,7 @@ def _markdown(doc: dict[str, Any]) -> str:
         m = r["metrics"]
         lines.append(f"| {r['seed']} | {r['variant']} | {cell(m.get('auc_add'))} | {cell(m.get('auc_adds'))} | "
                      f"{cell(m.get('median_rotation_error_deg'))} | {cell(m['train_minutes'])} |")
-    lines += ["", "![accuracy curves](" + ("accuracy" if doc["budget"] != "smoke" else "accuracy_smoke")
-              + "_curves.png)", ""]
+    lines += ["", f"![accuracy curves]({_stem(doc['budget'])}_curves.png)", ""]
     return "\n".join(lines)
 
 

@@ -119,6 +119,10 @@ class TrainConfig:
                             "(its detector part is loaded)", metavar="CKPT", group="model")
     trainable: str = _opt("all", "which parameters train; the rest are frozen", choices=TRAINABLE,
                           group="model")
+    feature_cache: int = _opt(0, "with --trainable pose: compute the frozen detector's features of every "
+                              "training image N times (N augmented draws) before training and train the pose "
+                              "branch on them, on jittered ground-truth boxes (0: off)", metavar="N",
+                              group="model")
     # ---- optimisation
     optimizer: str = _opt("sgd", "optimizer", choices=OPTIMIZERS, group="optim")
     lr: float = _opt(0.01, "peak learning rate", group="optim")
@@ -210,7 +214,10 @@ class TrainConfig:
             value = getattr(self, name)
             if value is not None and value < 1:
                 raise ValueError(f"{name} must be >= 1, instead got {value}")
-        for name in ("eval_every", "workers", "warmup_iters"):
+        if self.feature_cache and self.trainable != "pose":
+            raise ValueError(f"feature_cache needs trainable='pose' (only a frozen detector's features can be "
+                             f"cached), instead got trainable={self.trainable!r}")
+        for name in ("eval_every", "workers", "warmup_iters", "feature_cache"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, instead got {getattr(self, name)}")
         if not self.lr > 0:

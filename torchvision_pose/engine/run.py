@@ -42,7 +42,6 @@ from torchvision_pose.engine.distributed import (
     cleanup_distributed,
     gather_objects,
     setup_distributed,
-    unwrap,
     wrap_ddp,
 )
 from torchvision_pose.engine.errors import CheckpointError, IncompatibleCheckpointError
@@ -239,9 +238,21 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
 
     set_trainable(model, cfg.trainable)
     model.to(dist.device)
+    train_model: torch.nn.Module = model
+    train_set = data.train
+    if cfg.feature_cache:
+        from torchvision_pose.engine.feature_cache import PoseBranchOnFeatures, cache_pose_features
+
+        if resume is not None:  # the features of the checkpoint's (frozen, so the same) detector
+            load_model_weights(model, resume["model"], f"checkpoint {resume_path}")
+        train_model = PoseBranchOnFeatures(model)
+        train_set = cache_pose_features(model, data.train, copies=cfg.feature_cache, seed=cfg.seed,
+                                        device=dist.device, progress=dist.is_main)
+        _say(dist, f"feature cache: {len(train_set)} items ({cfg.feature_cache} per image), "
+                   f"{train_set.nbytes / 2**20:.0f} MiB")
     _seed_everything(cfg.seed + 1000 * dist.rank + 1)
 
-    sampler = EpochSampler(len(data.train), batch_size=cfg.batch_size, seed=cfg.seed, rank=dist.rank,  # type: ignore[arg-type]
+    sampler = EpochSampler(len(train_set), batch_size=cfg.batch_size, seed=cfg.seed, rank=dist.rank,  # type: ignore[arg-type]
                            world_size=dist.world_size)
     total_steps = cfg.iterations or (cfg.epochs or DEFAULT_EPOCHS) * sampler.batches_per_epoch
     optimizer = build_optimizer(model.parameters(), name=cfg.optimizer, lr=cfg.lr, momentum=cfg.momentum,
@@ -269,9 +280,11 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
                           f"uninterrupted run", RuntimeWarning, stacklevel=2)
         _say(dist, f"resuming from {resume_path} at step {start_step} of {total_steps}")
 
-    ddp_model = wrap_ddp(model, dist, find_unused_parameters=cfg.ddp_find_unused)
-    loader = build_train_loader(data.train, sampler, workers=cfg.workers,  # type: ignore[arg-type]
+    ddp_model = wrap_ddp(train_model, dist, find_unused_parameters=cfg.ddp_find_unused)
+    # The cache is in this process's memory: worker processes would each get a copy.
+    loader = build_train_loader(train_set, sampler, workers=0 if cfg.feature_cache else cfg.workers,  # type: ignore[arg-type]
                                 pin_memory=dist.device.type == "cuda")
+    eval_model = model if cfg.feature_cache else ddp_model
     log = RunLog(output, enabled=dist.is_main, start_step=start_step)
     if start_step == 0:
         log.text("config", "```\n" + config_to_yaml(cfg) + "```")
@@ -280,7 +293,7 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
     def on_evaluate(step: int) -> dict[str, float]:
         if data.val is None:
             return {}
-        result = evaluate_model(ddp_model, data.val, objects, device=dist.device, dist=dist,
+        result = evaluate_model(eval_model, data.val, objects, device=dist.device, dist=dist,
                                 max_images=cfg.val_max_images, out_dir=output / "eval", amp_dtype=amp_dtype,
                                 workers=min(cfg.workers, 2), seed=cfg.seed)
         metrics = scalar_metrics(result)
@@ -292,7 +305,7 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
         if not dist.is_main:
             return
         state = ckpt_io.make_checkpoint(
-            unwrap(ddp_model), builder=cfg.model, builder_kwargs=builder_kwargs, objects=objects,
+            model, builder=cfg.model, builder_kwargs=builder_kwargs, objects=objects,
             config=cfg.to_dict(), step=step, epoch=step // sampler.batches_per_epoch, optimizer=optimizer,
             scheduler=scheduler, scaler=scaler, rng=rng, metrics=state.metrics, losses=state.losses,
         )

@@ -1,0 +1,216 @@
+"""The pose branch trained on cached detector features (engine.feature_cache, TrainConfig.feature_cache)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from torchvision_pose.engine.config import TrainConfig
+from torchvision_pose.engine.feature_cache import FeatureCache, PoseBranchOnFeatures, cache_pose_features
+from torchvision_pose.models import posercnn_loss, posercnn_resnet18_fpn, set_trainable
+from torchvision_pose.objects import ObjectSet
+from torchvision_pose.ops import PoseCoder
+
+
+def _model(**kwargs):
+    torch.manual_seed(0)
+    objects = ObjectSet.from_points([torch.rand(100, 3) * 0.1, torch.rand(100, 3) * 0.08], names=["a", "b"],
+                                    num_points=32)
+    defaults = dict(min_size=64, max_size=96, fpn_out_channels=16, non_local_channels=8, pose_head_channels=16,
+                    pose_representation_size=32, pose_gt_jitter=3, pose_rois_per_image=64)
+    model = posercnn_resnet18_fpn(objects=objects, **{**defaults, **kwargs})
+    return set_trainable(model, "pose")
+
+
+def _item(width, height, box, label, z):
+    K = torch.tensor([[80.0, 0.0, width / 2], [0.0, 80.0, height / 2], [0.0, 0.0, 1.0]])
+    target = {"boxes": torch.tensor([box], dtype=torch.float32), "labels": torch.tensor([label]),
+              "rotations": torch.eye(3)[None], "translations": torch.tensor([[0.01, -0.02, z]]),
+              "intrinsics": K, "image_id": torch.tensor(7)}
+    return torch.rand(3, height, width), target
+
+
+def _items():
+    torch.manual_seed(1)
+    return [_item(64, 64, [10.0, 12.0, 40.0, 50.0], 1, 0.6), _item(96, 64, [30.0, 8.0, 70.0, 44.0], 2, 0.8)]
+
+
+def _live_pose_loss(model, image, target):
+    """The pose loss on the ground-truth box itself, features computed now (float32)."""
+    model.eval()
+    with torch.no_grad():
+        images, (resized,) = model.transform([image], [{k: v for k, v in target.items() if k != "image_id"}])
+        features = model.backbone(images.tensors)
+    heads = model.roi_heads
+    boxes = [resized["boxes"]]
+    pooled = heads.pose_roi_pool(features, boxes, images.image_sizes)
+    rot, trans = heads.pose_predictor(heads.pose_head(pooled))
+    return posercnn_loss(rot, trans, boxes, [resized["intrinsics"]], [resized["rotations"]],
+                         [resized["translations"]], [resized["labels"]], [torch.tensor([0])], model.objects,
+                         PoseCoder(heads.rotation_repr, heads.pose_parameterization))
+
+
+def test_cached_features_give_the_live_features_pose_loss():
+    # Zero jitter: every pose RoI is the ground-truth box, so the cached branch's loss must be the
+    # loss computed from features recomputed now, in the resized image's frame.
+    model = _model(pose_jitter_scale=0.0, pose_jitter_shift=0.0, pose_gt_jitter=1)
+    items = _items()
+    for dtype, tol in ((torch.float32, 1e-5), (torch.float16, 2e-2)):
+        cache = cache_pose_features(model, items, dtype=dtype)
+        branch = PoseBranchOnFeatures(model)
+        for i, (image, target) in enumerate(items):
+            features, cached_target = cache[i]
+            assert features.dtype == dtype
+            expected = _live_pose_loss(model, image, target)
+            actual = branch([features], [cached_target])["loss_pose"]
+            torch.testing.assert_close(actual, expected, rtol=tol, atol=1e-7)
+
+
+def test_cache_holds_resized_targets_and_level_shapes():
+    model = _model(min_size=128, max_size=192)  # 2x upscale of both images
+    items = _items()
+    cache = cache_pose_features(model, items)
+    assert isinstance(cache, FeatureCache) and len(cache) == 2
+    assert cache.level_names == list(model.roi_heads.pose_roi_pool.featmap_names)
+    features, target = cache[1]
+    assert sorted(target) == ["boxes", "feature_shapes", "image_size", "intrinsics", "labels", "rotations",
+                              "translations"]
+    assert target["image_size"].tolist() == [128, 192]
+    torch.testing.assert_close(target["boxes"], items[1][1]["boxes"] * 2)
+    assert target["intrinsics"][0, 0].item() == pytest.approx(160.0)
+    # FPN strides 4, 8, 16, 32 of the (already 32-divisible) 128x192 input.
+    assert target["feature_shapes"].tolist() == [[32, 48], [16, 24], [8, 12], [4, 6]]
+    assert features.numel() == cache.channels * sum(h * w for h, w in target["feature_shapes"].tolist())
+    assert cache.nbytes == sum(f.numel() * 2 for f, _ in cache.items)
+    assert model.training  # the mode is restored
+
+
+def test_images_of_different_sizes_batch_by_padding():
+    # Loss is the mean over RoIs; both images have one box and the same number of RoIs, so the
+    # batch's loss is the mean of the single-image losses when padding changes nothing.
+    model = _model(pose_jitter_scale=0.0, pose_jitter_shift=0.0, pose_gt_jitter=2)
+    cache = cache_pose_features(model, _items(), dtype=torch.float32)
+    branch = PoseBranchOnFeatures(model)
+    (fa, ta), (fb, tb) = cache[0], cache[1]
+    assert ta["feature_shapes"].tolist() != tb["feature_shapes"].tolist()
+    single = [branch([f], [t])["loss_pose"] for f, t in ((fa, ta), (fb, tb))]
+    batched = branch([fa, fb], [ta, tb])["loss_pose"]
+    torch.testing.assert_close(batched, (single[0] + single[1]) / 2, rtol=1e-5, atol=1e-7)
+    levels = branch._levels([fa, fb], [ta, tb])
+    h, w = ta["feature_shapes"][0].tolist()
+    assert levels["0"].shape[-2:] == tuple(tb["feature_shapes"][0].tolist())
+    assert torch.all(levels["0"][0, :, :, w:] == 0)  # image a's padding
+    assert levels["0"][0, :, :h, :w].abs().sum() > 0
+
+
+def test_copies_draw_the_dataset_under_distinct_reproducible_seeds():
+    items = _items()
+
+    class Noisy(torch.utils.data.Dataset):
+        def __len__(self):
+            return 2
+
+        def __getitem__(self, i):
+            image, target = items[i]
+            return image * 0 + torch.rand(()), target  # one random grey level per read
+
+    model = _model()
+    first = cache_pose_features(model, Noisy(), copies=2, seed=3)
+    again = cache_pose_features(model, Noisy(), copies=2, seed=3)
+    assert len(first) == 4
+    for (fa, _), (fb, _) in zip(first.items, again.items):
+        torch.testing.assert_close(fa, fb)
+    assert not torch.equal(first[0][0], first[2][0])  # image 0, draws 0 and 1
+
+
+def test_bad_inputs_are_named():
+    model = _model()
+    with pytest.raises(ValueError, match="copies must be an int >= 1, instead got 0"):
+        cache_pose_features(model, _items(), copies=0)
+    image, target = _items()[0]
+    del target["rotations"]
+    with pytest.raises(ValueError, match=r"item 0: the target lacks \['rotations'\]"):
+        cache_pose_features(model, [(image, target)])
+    with pytest.raises(ValueError, match="pose_gt_jitter must be >= 1, instead got 0"):
+        PoseBranchOnFeatures(_model(pose_gt_jitter=0))
+    with pytest.raises(ValueError, match="roi_heads.pose_roi_pool"):
+        cache_pose_features(torch.nn.Linear(2, 2), _items())
+    with pytest.raises(ValueError, match="feature_cache needs trainable='pose'.*trainable='all'"):
+        TrainConfig.from_dict({"feature_cache": 1})
+    with pytest.raises(ValueError, match="feature_cache must be >= 0, instead got -1"):
+        TrainConfig.from_dict({"feature_cache": -1, "trainable": "pose"})
+
+
+def _pose_stage(tmp_path, init, data, name, iterations, **extra):
+    return TrainConfig.from_dict({
+        "dataset": "synthetic", "data": str(data), "synthetic_images": 8, "synthetic_test_images": 4,
+        "synthetic_size": [96, 72], "min_size": 72, "max_size": 96, "val_split": None,
+        "model_kwargs": _tiny_kwargs(), "init": str(init), "trainable": "pose", "feature_cache": 2,
+        "pose_gt_jitter": 4, "pose_rois_per_image": 16, "iterations": iterations, "batch_size": 2,
+        "optimizer": "adamw", "lr": 1e-3, "warmup_iters": 0, "lr_schedule": "constant", "checkpoint_every": 2,
+        "workers": 0, "progress": False, "output": str(tmp_path / name), **extra,
+    })
+
+
+def _tiny_kwargs():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from tiny import MODEL_KWARGS
+
+    from torchvision_pose.engine.config import parse_key_values
+
+    return parse_key_values(MODEL_KWARGS)
+
+
+def test_train_with_feature_cache_trains_only_the_pose_branch_and_resumes(tmp_path, tmp_path_factory, monkeypatch):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from tiny import data_dir, one_thread, tiny_run
+
+    from torchvision_pose.engine.builders import load_trained_model
+    from torchvision_pose.engine.checkpoint import load_checkpoint
+    from torchvision_pose.engine.run import train
+
+    init = tiny_run(tmp_path_factory) / "checkpoint.pt"
+    data = data_dir(tmp_path_factory)
+    from torchvision_pose.engine import checkpoint as ckpt_io
+
+    save = ckpt_io.save_checkpoint
+
+    def save_then_crash(state, path):
+        save(state, path)
+        if state["step"] == 2:
+            raise KeyboardInterrupt  # a crash right after the first checkpoint
+
+    with one_thread():
+        straight = train(_pose_stage(tmp_path, init, data, "straight", 4))
+        monkeypatch.setattr(ckpt_io, "save_checkpoint", save_then_crash)
+        with pytest.raises(KeyboardInterrupt):
+            train(_pose_stage(tmp_path, init, data, "resumed", 4))
+        monkeypatch.setattr(ckpt_io, "save_checkpoint", save)
+        resumed = train(_pose_stage(tmp_path, init, data, "resumed", 4, resume="last"))
+    assert resumed.resumed_from == 2
+    assert straight.step == resumed.step == 4
+    assert set(straight.losses) == {"loss_pose"}
+    assert resumed.losses == straight.losses
+
+    before = load_checkpoint(init)["model"]
+    after = load_checkpoint(straight.checkpoint)["model"]
+    resumed_state = load_checkpoint(resumed.checkpoint)["model"]
+    pose_keys = [k for k in after if k.startswith(("roi_heads.pose_head", "roi_heads.pose_predictor"))]
+    assert pose_keys
+    assert any(not torch.equal(before[k], after[k]) for k in pose_keys)
+    for k in (k for k, v in after.items() if isinstance(v, torch.Tensor)):
+        torch.testing.assert_close(resumed_state[k], after[k])
+        if k not in pose_keys:
+            torch.testing.assert_close(after[k], before[k], msg=f"{k} changed but is frozen")
+    model, _, _ = load_trained_model(straight.checkpoint)  # an ordinary checkpoint of the whole model
+    assert model.roi_heads.pose_gt_jitter == 4
+    summary = json.loads((tmp_path / "straight" / "summary.json").read_text())
+    assert summary["step"] == 4

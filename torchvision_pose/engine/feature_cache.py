@@ -1,0 +1,207 @@
+"""Training the pose branch on cached detector features (``feature_cache``).
+
+In a pose-only stage (``trainable="pose"``) the backbone, FPN, RPN and box branch are frozen, so
+every step recomputes the same features of the same images, and on a CPU that is most of the
+step. :func:`cache_pose_features` computes them once: per training image (and per augmented
+draw, ``copies``), the FPN levels the pose pooler reads (``roi_heads.pose_roi_pool``'s
+``featmap_names``), flattened into one float16 tensor, with the targets in the resized image's
+frame. :class:`PoseBranchOnFeatures` is the model :func:`~torchvision_pose.engine.trainer.fit`
+then trains: it pools jittered ground-truth boxes (``pose_gt_jitter`` copies per box; the box
+branch's proposals are not computed) from the cached levels and returns the pose loss.
+
+What changes against the uncached stage: the pose RoIs are jittered ground truth only (no RPN
+proposals), and each image is seen with ``copies`` fixed augmentations instead of a new one per
+step. Memory: ``C * sum(h_l * w_l) * 2`` bytes per image and copy, e.g. 0.5 MB for a 64-channel
+FPN at 256x192 and 13 MB for the default 256 channels at 640x480 (:attr:`FeatureCache.nbytes`).
+
+Example:
+    >>> from torchvision_pose.models import posercnn_resnet18_fpn
+    >>> objects = ObjectSet.from_points([torch.rand(200, 3) * 0.1], names=["a"], num_points=32)
+    >>> model = posercnn_resnet18_fpn(objects=objects, min_size=64, max_size=64, pose_gt_jitter=2)
+    >>> target = {"boxes": torch.tensor([[8.0, 8.0, 40.0, 40.0]]), "labels": torch.tensor([1]),
+    ...           "rotations": torch.eye(3)[None], "translations": torch.tensor([[0.0, 0.0, 0.5]]),
+    ...           "intrinsics": torch.tensor([[60.0, 0, 32], [0, 60.0, 32], [0, 0, 1]])}
+    >>> cache = cache_pose_features(model, [(torch.rand(3, 64, 64), target)])
+    >>> features, t = cache[0]
+    >>> features.dtype, sorted(t)[:3]
+    (torch.float16, ['boxes', 'feature_shapes', 'image_size'])
+    >>> sorted(PoseBranchOnFeatures(model)([features], [t]))
+    ['loss_pose']
+"""
+
+from __future__ import annotations
+
+import sys
+from collections import OrderedDict
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch.utils.data import Dataset
+
+from torchvision_pose.engine.data import seeded
+from torchvision_pose.objects import ObjectSet  # noqa: F401  (the doctest's namespace)
+
+__all__ = ["FeatureCache", "PoseBranchOnFeatures", "cache_pose_features", "POSE_TARGET_KEYS"]
+
+#: Target keys the pose loss reads; the cache keeps only these (plus its own two).
+POSE_TARGET_KEYS = ("boxes", "labels", "rotations", "translations", "intrinsics")
+
+
+class FeatureCache(Dataset):
+    """Cached pose-pooler features and resized targets: item ``i`` is ``(features, target)``.
+
+    ``features`` is ``(C * sum_l h_l * w_l,)`` (the levels flattened and concatenated, in the
+    pooler's level order); ``target`` holds :data:`POSE_TARGET_KEYS` in the resized image's frame,
+    ``image_size`` ``(2,)`` (height, width before padding) and ``feature_shapes`` ``(L, 2)``.
+    """
+
+    def __init__(self, items: list[tuple[Tensor, dict[str, Tensor]]], level_names: Sequence[str], channels: int
+                 ) -> None:
+        self.items = items
+        self.level_names = list(level_names)
+        self.channels = int(channels)
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, index: int) -> tuple[Tensor, dict[str, Tensor]]:
+        return self.items[index]
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the cached features."""
+        return sum(f.numel() * f.element_size() for f, _ in self.items)
+
+
+def _pose_pooler(model: nn.Module) -> Any:
+    roi_heads = getattr(model, "roi_heads", None)
+    pooler = getattr(roi_heads, "pose_roi_pool", None)
+    if pooler is None:
+        raise ValueError(f"model must be a PoseRCNN with a pose branch (roi_heads.pose_roi_pool), instead got "
+                         f"{type(model).__name__} without one")
+    return pooler
+
+
+@torch.no_grad()
+def cache_pose_features(model: nn.Module, dataset: Any, *, copies: int = 1, seed: int = 0,
+                        device: torch.device | str | None = None, dtype: torch.dtype = torch.float16,
+                        progress: bool = False) -> FeatureCache:
+    """Run the frozen part of ``model`` once over ``dataset`` and keep what the pose branch needs.
+
+    Args:
+        model: a :class:`~torchvision_pose.models.PoseRCNN`; its ``transform`` and ``backbone`` run
+            in eval mode (the model's mode is restored afterwards).
+        dataset: ``(image, target)`` items, targets with :data:`POSE_TARGET_KEYS`.
+        copies: draws per image; item ``c * len(dataset) + i`` is draw ``c`` of image ``i``, read
+            under the seed ``(seed, c, i)`` so that random augmentation differs between draws and
+            is the same in every run.
+        seed: the base seed of the draws.
+        device: where the backbone runs (default: the model's device); the cache is on the CPU.
+        dtype: storage dtype of the features (float16 halves the memory; the pose branch computes
+            in float32).
+        progress: print a line every 10 % of the images.
+
+    Returns:
+        the :class:`FeatureCache`.
+    """
+    if isinstance(copies, bool) or not isinstance(copies, int) or copies < 1:
+        raise ValueError(f"copies must be an int >= 1, instead got {copies!r}")
+    names = list(_pose_pooler(model).featmap_names)
+    device = torch.device(device) if device is not None else next(model.parameters()).device
+    was_training = model.training
+    model.eval()
+    items: list[tuple[Tensor, dict[str, Tensor]]] = []
+    channels = 0
+    n = len(dataset)
+    total = copies * n
+    try:
+        for c in range(copies):
+            for i in range(n):
+                with seeded(((seed * 1_000_003 + c) * 1_000_003 + i) % (1 << 31)):
+                    image, target = dataset[i]
+                missing = [k for k in POSE_TARGET_KEYS if k not in target]
+                if missing:
+                    raise ValueError(f"dataset item {i}: the target lacks {missing} (the pose loss needs "
+                                     f"{list(POSE_TARGET_KEYS)}), instead it has {sorted(target)}")
+                target = {k: target[k].to(device) for k in POSE_TARGET_KEYS}
+                images, (resized,) = model.transform([image.to(device)], [target])
+                features = model.backbone(images.tensors)
+                if isinstance(features, Tensor):
+                    features = OrderedDict([("0", features)])
+                levels = [features[name][0] for name in names]
+                channels = levels[0].shape[0]
+                flat = torch.cat([lv.reshape(-1) for lv in levels]).to("cpu", dtype)
+                entry = {k: resized[k].cpu() for k in POSE_TARGET_KEYS}
+                entry["image_size"] = torch.tensor(images.image_sizes[0], dtype=torch.int64)
+                entry["feature_shapes"] = torch.tensor([list(lv.shape[-2:]) for lv in levels], dtype=torch.int64)
+                items.append((flat, entry))
+                done = len(items)
+                if progress and (done == total or done % max(1, total // 10) == 0):
+                    print(f"feature cache: {done}/{total} images", file=sys.stderr, flush=True)
+    finally:
+        model.train(was_training)
+    return FeatureCache(items, names, channels)
+
+
+class PoseBranchOnFeatures(nn.Module):
+    """The pose branch of a model, run on cached features: ``forward(features, targets)`` -> ``{"loss_pose"}``.
+
+    Shares its modules with ``model`` (training this trains ``model.roi_heads``' pose branch).
+    Each step's RoIs are ``pose_gt_jitter`` jittered copies of every ground-truth box, at most
+    ``pose_rois_per_image`` per image (as :meth:`~torchvision_pose.models.PoseRoIHeads.select_pose_samples`
+    without proposals).
+
+    Args:
+        model: a :class:`~torchvision_pose.models.PoseRCNN` whose ``roi_heads.pose_gt_jitter`` is at least 1.
+    """
+
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__()
+        pooler = _pose_pooler(model)
+        jitter = int(getattr(model.roi_heads, "pose_gt_jitter", 0))
+        if jitter < 1:
+            raise ValueError(f"training on cached features uses jittered ground-truth boxes only: pose_gt_jitter "
+                             f"must be >= 1, instead got {jitter}")
+        self.roi_heads = model.roi_heads
+        self.level_names = list(pooler.featmap_names)
+
+    def _levels(self, features: Sequence[Tensor], targets: Sequence[Mapping[str, Tensor]]) -> dict[str, Tensor]:
+        per_image: list[list[Tensor]] = []
+        for flat, t in zip(features, targets):
+            shapes = t["feature_shapes"].tolist()
+            if len(shapes) != len(self.level_names):
+                raise ValueError(f"cached features have {len(shapes)} levels, the pose pooler reads "
+                                 f"{len(self.level_names)} ({self.level_names})")
+            sizes = [h * w for h, w in shapes]
+            channels = flat.numel() // sum(sizes)
+            if channels * sum(sizes) != flat.numel():
+                raise ValueError(f"cached features of {flat.numel()} values do not split into levels "
+                                 f"{shapes} of equal channels")
+            chunks = torch.split(flat.float(), [channels * s for s in sizes])
+            per_image.append([c.view(channels, h, w) for c, (h, w) in zip(chunks, shapes)])
+        levels: dict[str, Tensor] = OrderedDict()
+        for li, name in enumerate(self.level_names):
+            maps = [im[li] for im in per_image]
+            height = max(m.shape[-2] for m in maps)
+            width = max(m.shape[-1] for m in maps)
+            levels[name] = torch.stack([m if m.shape[-2:] == (height, width)
+                                        else F.pad(m, (0, width - m.shape[-1], 0, height - m.shape[-2]))
+                                        for m in maps])
+        return levels
+
+    def forward(self, features: list[Tensor], targets: list[dict[str, Tensor]]) -> dict[str, Tensor]:
+        if len(features) != len(targets):
+            raise ValueError(f"features and targets must have one entry per image, instead got {len(features)} "
+                             f"and {len(targets)}")
+        heads = self.roi_heads
+        levels = self._levels(features, targets)
+        image_shapes = [(int(t["image_size"][0]), int(t["image_size"][1])) for t in targets]
+        empty = [t["boxes"].new_zeros((0, 4)) for t in targets]
+        no_labels = [t["labels"].new_zeros((0,)) for t in targets]
+        rois, matched = heads.select_pose_samples(empty, no_labels, no_labels, targets, image_shapes)
+        pooled = heads.pose_roi_pool(levels, rois, image_shapes)
+        rot_codes, trans_codes = heads.pose_predictor(heads.pose_head(pooled))
+        return {"loss_pose": heads._pose_loss(rot_codes, trans_codes, rois, matched, targets)}
