@@ -107,3 +107,34 @@ def test_target_checks_say_met_or_missed_by_how_much():
     assert "+1.0 points, spread 2.5 — missed" in acc.target_checks(table)[3]
     table["direct"]["auc_add"] = _row(49.0, None, 1)
     assert "needs two seeds of each" in acc.target_checks(table)[3]
+
+
+@pytest.mark.slow
+def test_shared_detector_budget_trains_one_detector_and_pose_branches_on_cached_features(tmp_path):
+    # smoke-long has cpu-long's schedule: one detector per seed, then each variant's pose branch
+    # from its detector weights on cached features, evaluated every 2 steps.
+    cmd = [sys.executable, str(SCRIPT), "--budget", "smoke-long", "--variants", "roi", "roi_nl", "--seeds", "0",
+           "--work", str(tmp_path / "work"), "--output", str(tmp_path / "out")]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    import torch
+
+    from torchvision_pose.engine.checkpoint import load_checkpoint
+
+    seed_dir = tmp_path / "work" / "tabletop" / "smoke-long" / "seed0"
+    assert sorted(p.name for p in seed_dir.iterdir()) == ["roi", "roi_nl", "shared_detector"]
+    assert proc.stderr.count("feature cache: 16 items (2 per image)") == 2
+    detector = torch.load(seed_dir / "shared_detector" / "detector_weights.pt", weights_only=True)
+    assert detector and not any(k.startswith("roi_heads.pose_") for k in detector)
+    for variant in ("roi", "roi_nl"):
+        ck = load_checkpoint(seed_dir / variant / "pose" / "checkpoint.pt")
+        assert ck["config"]["init"].endswith("shared_detector/detector_weights.pt")
+        assert ck["config"]["feature_cache"] == 2 and ck["config"]["non_local"] == (variant == "roi_nl")
+        for k, v in detector.items():
+            assert torch.equal(ck["model"][k], v), (variant, k)
+    doc = json.loads((tmp_path / "out" / "accuracy_smoke.json").read_text())
+    for run in doc["runs"]:
+        shared, pose = run["stages"]
+        assert shared["name"] == "shared_detector" and shared["shared"] and shared["mean_step_time_s"] > 0
+        assert [p["step"] for p in pose["curve"]] == [2, 4]
+    assert "runs once per seed" in (tmp_path / "out" / "accuracy_smoke.md").read_text()
