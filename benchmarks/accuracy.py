@@ -110,9 +110,10 @@ BUDGETS: dict[str, dict[str, Any]] = {
     },
     "cpu": _recipe_budget(DEMO_RECIPE, "the tvpose demo's recipe: about 15 minutes per run on 2 CPU cores"),
     "cpu-long": {
-        **_recipe_budget(DEMO_RECIPE, "about 1.5 hours per seed and 25 minutes per further variant on 2 CPU "
-                                      "cores: one detector per seed (2.4x the demo's), shared by the variants, "
-                                      "and 2.25x the demo's pose stage on cached features, 2.5x its data"),
+        **_recipe_budget(DEMO_RECIPE, "on 2 CPU cores about 45 minutes for a seed's first variant and 15 for "
+                                      "each further one: one detector per seed (2.4x the demo's), shared by "
+                                      "the variants, and 2.25x the demo's pose stage on cached features, 2.5x "
+                                      "its data"),
         "train_images": 1200,
         "shared_detector": True,
         "stages": [{"name": "detector", "trainable": "all", "iterations": 600, "pose_rois_per_image": 32,
@@ -535,7 +536,9 @@ def _markdown(doc: dict[str, Any]) -> str:
                   f"(`{FULL_MODEL}`), and every variant's pose branch starts afresh on its detector weights (the "
                   "same detector and features for all variants; the joint stage's pose loss shaped the backbone "
                   "with the full model's pose codes). `feature_cache` stages train the pose branch on the "
-                  "frozen detector's cached features and jittered ground-truth boxes (docs/training.md)."]
+                  "frozen detector's cached features and jittered ground-truth boxes (docs/training.md). "
+                  "A variant's training time includes the shared stage's; building the feature cache "
+                  "(about a minute) is not counted."]
     lines += ["", "Variant overrides: " + "; ".join(f"`{k}`: `{json.dumps(v)}`" for k, v in doc["variants"].items()),
               "", "## Runs", "", "| seed | variant | ADD AUC | ADD-S AUC | median rot. (deg) | train (min) |",
               "| ---: | --- | ---: | ---: | ---: | ---: |"]
@@ -554,11 +557,27 @@ def _plot(path: Path, results: list[dict[str, Any]]) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(11, 4.5), dpi=100)
+    # A third panel when the last stages evaluated periodically: median rotation error by step.
+    progress = [(r["seed"], r["variant"], r["stages"][-1].get("curve") or []) for r in results]
+    progress = [(seed, v, [p for p in c if "median_rotation_error_deg" in p]) for seed, v, c in progress]
+    progress = [p for p in progress if p[2]]
+    panels = 3 if progress else 2
+    fig = Figure(figsize=(5.5 * panels, 4.5), dpi=100)
     FigureCanvasAgg(fig)
     th = CURVE_THRESHOLDS * 100
+    if progress:
+        ax = fig.add_subplot(1, panels, 3)
+        for seed, variant, curve in progress:
+            ax.plot([p["step"] for p in curve], [p["median_rotation_error_deg"] for p in curve], marker="o",
+                    label=f"{variant}, seed {seed}")
+        ax.set_xlabel("pose-stage iteration")
+        ax.set_ylabel("median rotation error (deg)")
+        ax.set_title("test split, detections, during the last stage")
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
     for i, error in enumerate(("add", "adds")):
-        ax = fig.add_subplot(1, 2, i + 1)
+        ax = fig.add_subplot(1, panels, i + 1)
         curves: dict[str, list[list[float]]] = {}
         for r in results:
             curves.setdefault(r["variant"], []).append(r["metrics"]["curves"][error])
