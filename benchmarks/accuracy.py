@@ -562,6 +562,7 @@ def _plot(path: Path, results: list[dict[str, Any]]) -> None:
     progress = [(seed, v, [p for p in c if "median_rotation_error_deg" in p]) for seed, v, c in progress]
     progress = [p for p in progress if p[2]]
     panels = 3 if progress else 2
+    colour = {name: f"C{i}" for i, name in enumerate(("box-only", *ORDER))}  # the same in every panel
     fig = Figure(figsize=(5.5 * panels, 4.5), dpi=100)
     FigureCanvasAgg(fig)
     th = CURVE_THRESHOLDS * 100
@@ -569,6 +570,7 @@ def _plot(path: Path, results: list[dict[str, Any]]) -> None:
         ax = fig.add_subplot(1, panels, 3)
         for seed, variant, curve in progress:
             ax.plot([p["step"] for p in curve], [p["median_rotation_error_deg"] for p in curve], marker="o",
+                    color=colour.get(variant), linestyle="-" if seed == progress[0][0] else ":",
                     label=f"{variant}, seed {seed}")
         ax.set_xlabel("pose-stage iteration")
         ax.set_ylabel("median rotation error (deg)")
@@ -585,7 +587,7 @@ def _plot(path: Path, results: list[dict[str, Any]]) -> None:
                 curves.setdefault("box-only", []).append(r["box_only"]["curves"][error])
         for name, cs in curves.items():
             ax.plot(th, np.mean(cs, axis=0), label=f"{name} ({len(cs)} seed{'s' if len(cs) > 1 else ''})",
-                    linestyle="--" if name == "box-only" else "-")
+                    color=colour.get(name), linestyle="--" if name == "box-only" else "-")
         ax.set_xlabel("threshold (cm)")
         ax.set_ylabel("accuracy (%)")
         ax.set_title(f"{error.upper()} accuracy, mean over seeds")
