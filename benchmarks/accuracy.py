@@ -122,6 +122,20 @@ BUDGETS: dict[str, dict[str, Any]] = {
                     "lr": 1e-3, "warmup_iters": 20, "pose_gt_jitter": 32, "pose_rois_per_image": 128,
                     "val_split": "test", "eval_every": 300}],
     },
+    # cpu-long's data and detector (trained once, found finished), a pose stage three times longer:
+    # how far more pose iterations alone go.
+    "cpu-long-pose3x": {
+        **_recipe_budget(DEMO_RECIPE, "cpu-long's data and shared detector, its pose stage 3x longer (2,700 "
+                                      "iterations)"),
+        "train_images": 1200,
+        "shared_detector": True,
+        "data_and_detector_from": "cpu-long",
+        "stages": [{"name": "detector", "trainable": "all", "iterations": 600, "pose_rois_per_image": 32,
+                    "pose_gt_jitter": 4},
+                   {"name": "pose", "trainable": "pose", "feature_cache": 1, "iterations": 2700, "optimizer": "adamw",
+                    "lr": 1e-3, "warmup_iters": 20, "pose_gt_jitter": 32, "pose_rois_per_image": 128,
+                    "val_split": "test", "eval_every": 450}],
+    },
     "gpu": {
         "train_images": 4000, "test_images": 200, "image_size": [320, 240],
         "base": {"model": "posercnn_resnet18_fpn", "min_size": 240, "max_size": 320, "model_kwargs": _GPU_MODEL,
@@ -191,7 +205,10 @@ def _stage_configs(suite: str, budget_name: str, seed: int, variant: str, work: 
 
     budget = BUDGETS[budget_name]
     w, h = budget["image_size"]
-    data = _data_root(work, suite, budget_name, seed)
+    source = budget.get("data_and_detector_from", budget_name)
+    if source != budget_name and BUDGETS[source]["stages"][0] != budget["stages"][0]:
+        raise ValueError(f"budget {budget_name!r} reuses {source!r}'s detector, so its first stage must be the same")
+    data = _data_root(work, suite, source, seed)
     common: dict[str, Any] = {"split": "train", "val_split": None, "seed": seed, "device": device, "progress": False,
                               "workers": 0, **budget["base"]}
     if SUITES[suite]["objects"] == "ycbv":
@@ -212,7 +229,7 @@ def _stage_configs(suite: str, budget_name: str, seed: int, variant: str, work: 
             # One detector per seed, trained with the full model's pose branch; the variants' pose
             # branches start afresh on its weights (detector_weights.pt, written by run_one).
             values = {**common, **VARIANTS[FULL_MODEL], **options,
-                      "output": str(_shared_detector_dir(work, suite, budget_name, seed))}
+                      "output": str(_shared_detector_dir(work, suite, source, seed))}
         cfg = TrainConfig.from_dict(values)
         configs.append(cfg)
         init = Path(cfg.output) / (DETECTOR_WEIGHTS if i == 0 and budget.get("shared_detector") else "checkpoint.pt")
