@@ -97,6 +97,19 @@ _GPU_MODEL = {
     "rpn_batch_size_per_image": 256, "box_batch_size_per_image": 256, "box_detections_per_img": 50,
 }
 
+def _cpu_long(note: str, *, pose_iterations: int, eval_every: int, **extra: Any) -> dict[str, Any]:
+    """A ``shared_detector`` budget on the demo's model: 1,200 images, 600 detector iterations, a
+    pose stage on cached features."""
+    return {
+        **_recipe_budget(DEMO_RECIPE, note), "train_images": 1200, "shared_detector": True, **extra,
+        "stages": [{"name": "detector", "trainable": "all", "iterations": 600, "pose_rois_per_image": 32,
+                    "pose_gt_jitter": 4},
+                   {"name": "pose", "trainable": "pose", "feature_cache": 1, "iterations": pose_iterations,
+                    "optimizer": "adamw", "lr": 1e-3, "warmup_iters": 20, "pose_gt_jitter": 32,
+                    "pose_rois_per_image": 128, "val_split": "test", "eval_every": eval_every}],
+    }
+
+
 #: Training budgets. ``cpu`` is the demo's recipe (``tvpose demo``), so the demo's numbers are this
 #: benchmark's ``roi_nl`` at seed 0; ``cpu-long`` is for runs of hours in the background.
 BUDGETS: dict[str, dict[str, Any]] = {
@@ -109,33 +122,13 @@ BUDGETS: dict[str, dict[str, Any]] = {
                     "pose_rois_per_image": 32, "val_split": "test", "eval_every": 2}],
     },
     "cpu": _recipe_budget(DEMO_RECIPE, "the tvpose demo's recipe: about 15 minutes per run on 2 CPU cores"),
-    "cpu-long": {
-        **_recipe_budget(DEMO_RECIPE, "on 2 CPU cores about 45 minutes for a seed's first variant and 15 for "
-                                      "each further one: one detector per seed (2.4x the demo's), shared by "
-                                      "the variants, and 2.25x the demo's pose stage on cached features, 2.5x "
-                                      "its data"),
-        "train_images": 1200,
-        "shared_detector": True,
-        "stages": [{"name": "detector", "trainable": "all", "iterations": 600, "pose_rois_per_image": 32,
-                    "pose_gt_jitter": 4},
-                   {"name": "pose", "trainable": "pose", "feature_cache": 1, "iterations": 900, "optimizer": "adamw",
-                    "lr": 1e-3, "warmup_iters": 20, "pose_gt_jitter": 32, "pose_rois_per_image": 128,
-                    "val_split": "test", "eval_every": 300}],
-    },
+    "cpu-long": _cpu_long("on 2 CPU cores about 45 minutes for a seed's first variant and 15 for each further one: "
+                          "one detector per seed (2.4x the demo's), shared by the variants, and 2.25x the demo's "
+                          "pose stage on cached features, 2.5x its data", pose_iterations=900, eval_every=300),
     # cpu-long's data and detector (trained once, found finished), a pose stage three times longer:
     # how far more pose iterations alone go.
-    "cpu-long-pose3x": {
-        **_recipe_budget(DEMO_RECIPE, "cpu-long's data and shared detector, its pose stage 3x longer (2,700 "
-                                      "iterations)"),
-        "train_images": 1200,
-        "shared_detector": True,
-        "data_and_detector_from": "cpu-long",
-        "stages": [{"name": "detector", "trainable": "all", "iterations": 600, "pose_rois_per_image": 32,
-                    "pose_gt_jitter": 4},
-                   {"name": "pose", "trainable": "pose", "feature_cache": 1, "iterations": 2700, "optimizer": "adamw",
-                    "lr": 1e-3, "warmup_iters": 20, "pose_gt_jitter": 32, "pose_rois_per_image": 128,
-                    "val_split": "test", "eval_every": 450}],
-    },
+    "cpu-long-pose3x": _cpu_long("cpu-long's data and shared detector, its pose stage 3x longer (2,700 iterations)",
+                                 pose_iterations=2700, eval_every=450, data_and_detector_from="cpu-long"),
     "gpu": {
         "train_images": 4000, "test_images": 200, "image_size": [320, 240],
         "base": {"model": "posercnn_resnet18_fpn", "min_size": 240, "max_size": 320, "model_kwargs": _GPU_MODEL,
