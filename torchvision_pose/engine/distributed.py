@@ -91,9 +91,17 @@ def setup_distributed(device: str = "auto") -> DistInfo:
     return DistInfo(rank=rank, world_size=world_size, local_rank=local_rank, device=dev, backend=backend)
 
 
-def cleanup_distributed(info: DistInfo) -> None:
-    """Leave the process group (no-op for a single process)."""
+def cleanup_distributed(info: DistInfo, *, wait: bool = True) -> None:
+    """Leave the process group (no-op for a single process).
+
+    With ``wait``, all ranks meet at a barrier first: a Gloo rank that tears its group down while
+    another is still in its last steps can abort (``terminate called without an active
+    exception``). Pass ``wait=False`` when leaving on an error, which the other ranks may never
+    reach.
+    """
     if info.distributed and dist.is_initialized():
+        if wait:
+            dist.barrier()
         dist.destroy_process_group()
 
 

@@ -182,11 +182,14 @@ def train(cfg: TrainConfig, *, dist: DistInfo | None = None) -> TrainResult:
     flush_subnormals_to_zero()  # see its docstring: several times faster CPU steps
     own_group = dist is None
     dist = setup_distributed(cfg.device) if dist is None else dist
+    finished = False
     try:
-        return _train(cfg, dist)
+        result = _train(cfg, dist)
+        finished = True
+        return result
     finally:
         if own_group:
-            cleanup_distributed(dist)
+            cleanup_distributed(dist, wait=finished)
         if not flushed:
             torch.set_flush_denormal(False)
 
