@@ -233,7 +233,9 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
     # Same initial weights on every rank (DDP also broadcasts rank 0's), then per-rank streams.
     _seed_everything(cfg.seed)
     model = build_model(cfg.model, objects, builder_kwargs)
-    if init is not None:
+    if resume is not None:
+        load_model_weights(model, resume["model"], f"checkpoint {resume_path}")
+    elif init is not None:
         load_model_weights(model, init["model"], f"checkpoint {cfg.init}")
     elif detector_state is not None:
         load_detector_weights(model, detector_state, f"the weights in {cfg.init}")
@@ -246,8 +248,6 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
     if cfg.feature_cache:
         from torchvision_pose.engine.feature_cache import PoseBranchOnFeatures, cache_pose_features
 
-        if resume is not None:  # the features of the checkpoint's (frozen, so the same) detector
-            load_model_weights(model, resume["model"], f"checkpoint {resume_path}")
         train_model = PoseBranchOnFeatures(model)
         train_set = cache_pose_features(model, data.train, copies=cfg.feature_cache, seed=cfg.seed,
                                         device=dist.device, progress=dist.is_main)
@@ -268,7 +268,6 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
 
     start_step = 0
     if resume is not None:
-        load_model_weights(model, resume["model"], f"checkpoint {resume_path}")
         optimizer.load_state_dict(resume["optimizer"])
         scheduler.load_state_dict(resume["scheduler"])
         if scaler is not None and "scaler" in resume:
