@@ -83,6 +83,15 @@ def test_sigkilled_run_resumes_to_the_same_weights(tmp_path, tmp_path_factory):
     rows = read_metrics_csv(out / "metrics.csv")
     steps = [r["step"] for r in rows if r["tag"] == "train/loss"]
     assert steps == list(range(1, tiny.ITERATIONS + 1))  # no step logged twice
+    # step times cover both parts of the run (2 steps before the kill, 4 after: none is warm-up)
+    summary = json.loads((out / "summary.json").read_text())
+    assert resumed["step_time"]["steps"] == tiny.ITERATIONS
+    assert summary["mean_step_time_s"] == pytest.approx(resumed["step_time"]["mean_s"])
+    assert summary["mean_step_time_s"] > 0
+    # resuming the finished run trains nothing and keeps the run's step time
+    with tiny.one_thread():
+        assert main(["train", "--output", str(out), "--resume"]) == 0
+    assert json.loads((out / "summary.json").read_text())["mean_step_time_s"] == summary["mean_step_time_s"]
 
 
 def test_resume_refuses_changed_options(tmp_path_factory, capsys):

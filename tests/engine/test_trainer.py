@@ -13,6 +13,7 @@ from torchvision_pose.engine.data import EpochSampler, build_train_loader
 from torchvision_pose.engine.errors import NonFiniteLossError
 from torchvision_pose.engine.run_log import RunLog, read_metrics_csv
 from torchvision_pose.engine.trainer import (
+    FitResult,
     build_lr_scheduler,
     build_optimizer,
     fit,
@@ -143,3 +144,13 @@ def test_log_csv_clip_and_bf16_autocast(tmp_path):
     # a resumed run at step 2 drops the rows after it
     RunLog(tmp_path, start_step=2, tensorboard=False).close()
     assert {r["step"] for r in read_metrics_csv(tmp_path / "metrics.csv")} == {2}
+
+
+def test_step_time_record_excludes_warm_up_and_merges_an_earlier_part():
+    assert FitResult(step=0).step_time_record() is None
+    assert FitResult(step=0).step_time_record({"steps": 3, "mean_s": 0.5}) == {"steps": 3, "mean_s": 0.5}
+    # more than 4 steps: the first two are warm-up
+    record = FitResult(step=6, step_times=[9.0, 9.0, 1.0, 2.0, 3.0, 4.0]).step_time_record()
+    assert record == {"steps": 4, "mean_s": 2.5}
+    merged = FitResult(step=8, step_times=[1.0, 3.0]).step_time_record(record)
+    assert merged["steps"] == 6 and merged["mean_s"] == pytest.approx((10.0 + 4.0) / 6, rel=1e-12)

@@ -16,6 +16,8 @@ key                     value
 ``optimizer``, ...      ``optimizer``/``scheduler``/``scaler`` state dicts (training only)
 ``rng``                 per process, the torch/numpy/python RNG states (:func:`capture_rng_state`)
 ``metrics``, ``losses``  the last evaluation summary and the last step's losses (plain types)
+``step_time``           ``{"steps": n, "mean_s": seconds}`` over the whole run, resumes included
+                        (absent when unknown)
 ======================  ===================================================================
 
 A model is rebuilt from ``builder`` + ``builder_kwargs`` + ``objects`` (see
@@ -74,6 +76,7 @@ def make_checkpoint(
     rng: list[dict[str, Any]] | None = None,
     metrics: Mapping[str, Any] | None = None,
     losses: Mapping[str, float] | None = None,
+    step_time: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Assemble the checkpoint dict of a model (a ``DistributedDataParallel`` wrapper is
     unwrapped) and, for training, its optimizer, scheduler, AMP scaler and RNG states.
@@ -100,6 +103,8 @@ def make_checkpoint(
         "metrics": None if metrics is None else _check_plain(dict(metrics), "metrics"),
         "losses": None if losses is None else {str(k): float(v) for k, v in losses.items()},
     }
+    if step_time is not None:
+        ckpt["step_time"] = {"steps": int(step_time["steps"]), "mean_s": float(step_time["mean_s"])}
     if optimizer is not None:
         ckpt["optimizer"] = optimizer.state_dict()
     if scheduler is not None:

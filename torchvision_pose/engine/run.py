@@ -302,6 +302,8 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
         log.scalars(step, metrics, prefix="val/")
         return metrics
 
+    earlier_step_time = resume.get("step_time") if resume is not None else None
+
     def on_checkpoint(step: int, state: Any) -> None:
         rng = gather_objects(ckpt_io.capture_rng_state(), dist)
         if not dist.is_main:
@@ -310,6 +312,7 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
             model, builder=cfg.model, builder_kwargs=builder_kwargs, objects=objects,
             config=cfg.to_dict(), step=step, epoch=step // sampler.batches_per_epoch, optimizer=optimizer,
             scheduler=scheduler, scaler=scaler, rng=rng, metrics=state.metrics, losses=state.losses,
+            step_time=state.step_time_record(earlier_step_time),
         )
         ckpt_io.save_checkpoint(state, checkpoint_path)
         print(f"checkpoint saved: {checkpoint_path} (step {step})", file=sys.stderr, flush=True)
@@ -326,12 +329,14 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
     if resume is not None and not result.step_times:  # the resumed run was already complete
         result.losses = dict(resume.get("losses") or {})
         result.metrics = dict(resume.get("metrics") or {})
+    step_time = result.step_time_record(earlier_step_time)
+    mean_step_time = step_time["mean_s"] if step_time else None
     if dist.is_main:
         summary = {"step": result.step, "total_steps": total_steps, "losses": result.losses,
-                   "metrics": result.metrics,
-                   "mean_step_time_s": result.mean_step_time if result.step_times else None,
+                   "metrics": result.metrics, "mean_step_time_s": mean_step_time,
                    "processes": dist.world_size, "checkpoint": str(checkpoint_path)}
         (output / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return TrainResult(output=output, checkpoint=checkpoint_path, step=result.step, total_steps=total_steps,
-                       losses=result.losses, metrics=result.metrics, mean_step_time_s=result.mean_step_time,
+                       losses=result.losses, metrics=result.metrics,
+                       mean_step_time_s=float("nan") if mean_step_time is None else mean_step_time,
                        resumed_from=start_step if resume is not None else None, is_main=dist.is_main)

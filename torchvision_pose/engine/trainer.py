@@ -249,8 +249,27 @@ class FitResult:
     @property
     def mean_step_time(self) -> float:
         """Mean seconds per step, the first two (warm-up) steps excluded when there are more."""
-        times = self.step_times[2:] if len(self.step_times) > 4 else self.step_times
+        times = self._timed_steps()
         return sum(times) / len(times) if times else float("nan")
+
+    def _timed_steps(self) -> list[float]:
+        return self.step_times[2:] if len(self.step_times) > 4 else self.step_times
+
+    def step_time_record(self, earlier: Mapping[str, Any] | None = None) -> dict[str, Any] | None:
+        """The step times as a checkpoint stores them, ``{"steps": n, "mean_s": seconds}``
+        (warm-up steps excluded as in :attr:`mean_step_time`), merged with ``earlier``, the record
+        of the part of the run before a resume; ``None`` when no step was timed.
+
+        Example:
+            >>> FitResult(step=3, step_times=[1.0, 2.0]).step_time_record({"steps": 2, "mean_s": 3.0})
+            {'steps': 4, 'mean_s': 2.25}
+        """
+        times = self._timed_steps()
+        steps, total = len(times), sum(times)
+        if earlier and earlier.get("steps"):
+            steps += int(earlier["steps"])
+            total += int(earlier["steps"]) * float(earlier["mean_s"])
+        return {"steps": steps, "mean_s": total / steps} if steps else None
 
 
 def _write_diagnostic(folder: Path, step: int, rank: int, losses: Mapping[str, float], bad: Sequence[str],
