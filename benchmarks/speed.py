@@ -1286,6 +1286,18 @@ def _profile_lines(prof: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _load_reading(result: dict[str, Any]) -> str:
+    """Whether other jobs shared the CPU: a 1-minute load above the benchmark's own threads."""
+    loads, m = result["load_average"], result["machine"]
+    own = m["torch_threads"] or m["cores"]
+    if loads["max_1min"] > own + 0.75:
+        return (f"other jobs shared the CPU (load up to {loads['max_1min']:.1f} with {own} benchmark thread"
+                f"{'s' if own != 1 else ''}), so wall times are inflated and noisy; CPU times are the steadier "
+                "measure.")
+    return (f"no other job ran beside the benchmark (the load stayed at its {own} thread{'s' if own != 1 else ''}), "
+            "so wall and CPU times agree.")
+
+
 def write_markdown(result: dict[str, Any], path: Path) -> None:
     s, m, g = result["settings"], result["machine"], result["git"]
     loads = result["load_average"]
@@ -1297,8 +1309,9 @@ def write_markdown(result: dict[str, Any], path: Path) -> None:
         f"{'s' if m['torch_threads'] != 1 else ''}), torchvision {m['torchvision']}, device {m['device']}"
         f"{' (' + m['gpu'] + ')' if 'gpu' in m else ''}. Load average (1 min) {loads['start'][0]:.1f} at the start, "
         f"{loads['min_1min']:.1f}-{loads['max_1min']:.1f} during, {loads['end'][0]:.1f} at the end "
-        f"(`/proc/pressure/cpu` at the end: `{loads['cpu_pressure_end']}`): a shared machine, other jobs took most "
-        "of the CPU, so wall times are inflated and noisy; CPU times (one torch thread) are the steadier measure.",
+        f"(`/proc/pressure/cpu` at the end: `{loads['cpu_pressure_end']}`): {_load_reading(result)}"
+        + (f" This report was rewritten from `speed.json` at commit `{result['report_git']['commit']}`"
+           f"{' (dirty working tree)' if result['report_git']['dirty'] else ''}." if result.get("report_git") else ""),
         "",
         f"Settings: {s['width']}x{s['height']} input, the transform at `min_size={s['detector']['min_size']}, "
         f"max_size={s['detector']['max_size']}` (no resize), {s['num_objects']} objects "
@@ -1517,11 +1530,29 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="torch.set_flush_denormal(True) for the whole run (default off, as for a user)")
     p.add_argument("--skip-profile", action="store_true")
     p.add_argument("--skip-memory", action="store_true")
+    p.add_argument("--rewrite-report", action="store_true",
+                   help="measure nothing: write OUTPUT/speed.md again from OUTPUT/speed.json")
     return p.parse_args(argv)
+
+
+def rewrite_report(output: Path) -> dict[str, Any]:
+    """Write ``speed.md`` again from ``output/speed.json`` (no measuring), naming the commit that
+    wrote it beside the one that measured."""
+    path = Path(output) / "speed.json"
+    if not path.exists():
+        raise SystemExit(f"--rewrite-report: no {path} (run the benchmark first)")
+    result = json.loads(path.read_text())
+    result["report_git"] = _git(exclude=[":(exclude)benchmarks/results"])
+    path.write_text(json.dumps(result, indent=1) + "\n")
+    write_markdown(result, Path(output) / "speed.md")
+    print(f"rewrote {Path(output) / 'speed.md'} from {path}")
+    return result
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
+    if args.rewrite_report:
+        return rewrite_report(args.output)
     settings = make_settings(args)
     if settings["threads"]:
         torch.set_num_threads(settings["threads"])

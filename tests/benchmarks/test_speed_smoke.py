@@ -97,3 +97,26 @@ def test_table_is_printed_ratios_first(quick_result):
     _, _, stdout = quick_result
     header = next(line for line in stdout.splitlines() if line.startswith("what"))
     assert header.split()[1] == "ratio"
+
+
+@pytest.mark.slow
+def test_rewrite_report_keeps_the_numbers_and_names_both_commits(quick_result, tmp_path):
+    out, result, _ = quick_result
+    for name in ("speed.json", "speed.md"):
+        (tmp_path / name).write_text((out / name).read_text())
+    (tmp_path / "speed.md").unlink()
+    proc = subprocess.run([sys.executable, str(SCRIPT), "--rewrite-report", "--output", str(tmp_path)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    rewritten = json.loads((tmp_path / "speed.json").read_text())
+    assert {k: v for k, v in rewritten.items() if k != "report_git"} == result
+    md = (tmp_path / "speed.md").read_text()
+    assert "rewritten from `speed.json` at commit" in md
+    assert md.replace(md.split("\n")[2], "") == (out / "speed.md").read_text().replace(
+        (out / "speed.md").read_text().split("\n")[2], "")  # only the provenance paragraph differs
+
+
+def test_rewrite_report_without_a_measurement_says_so(tmp_path):
+    proc = subprocess.run([sys.executable, str(SCRIPT), "--rewrite-report", "--output", str(tmp_path)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and f"no {tmp_path / 'speed.json'}" in proc.stderr
