@@ -1213,18 +1213,27 @@ def _per_detection_ms(result: dict[str, Any], backbone: str) -> tuple[float, flo
                   key=lambda r: r["detections_per_image"][0])
     if len(rows) < 2 or rows[0]["detections_per_image"][0] == rows[-1]["detections_per_image"][0]:
         return None
-    lo, hi = rows[0], rows[-1]
-    extra = lambda r: r["wall_ms_per_image"]["posercnn"] - r["wall_ms_per_image"]["fasterrcnn"]  # noqa: E731
-    per = (extra(hi) - extra(lo)) / (hi["detections_per_image"][0] - lo["detections_per_image"][0])
-    return per, hi["wall_ms_per_image"]["fasterrcnn"]
+    hi = rows[-1]
+    # The row with the most detections alone: the difference of two rows' overheads is smaller than
+    # this machine's round-to-round noise. Its fixed costs (a few ms) make this a slight over-estimate.
+    extra = hi["wall_ms_per_image"]["posercnn"] - hi["wall_ms_per_image"]["fasterrcnn"]
+    return extra / hi["detections_per_image"][0], hi["wall_ms_per_image"]["fasterrcnn"]
 
 
-def _ratio_verdict(head: str, ratio: float, target: float) -> str:
-    """One target line for an overhead ratio: met, or by how much it is missed."""
+def _ratio_verdict(head: str, ratio: float, target: float, rounds: Sequence[float] = ()) -> str:
+    """One target line for an overhead ratio: met, or by how much it is missed, and the spread of
+    the per-round ratios (when the target lies inside it, this run cannot tell the two apart)."""
     if ratio <= target:
-        return f"- {head}: **met** (<= {target}x)."
-    return (f"- {head}: **NOT met**, {ratio - target:+.3f}x over the {target}x target "
-            f"({100 * (ratio - 1):.0f} % overhead instead of {100 * (target - 1):.0f} %).")
+        line = f"- {head}: **met** (<= {target}x)."
+    else:
+        line = (f"- {head}: **NOT met**, {ratio - target:+.3f}x over the {target}x target "
+                f"({100 * (ratio - 1):.0f} % overhead instead of {100 * (target - 1):.0f} %).")
+    if len(rounds) > 1:
+        lo, hi = min(rounds), max(rounds)
+        line += f" Rounds {lo:.3f}-{hi:.3f}"
+        line += (": the target lies inside this spread, so the verdict is within the noise." if lo <= target < hi
+                 else ".")
+    return line
 
 
 def verdicts(result: dict[str, Any]) -> list[str]:
@@ -1235,13 +1244,13 @@ def verdicts(result: dict[str, Any]) -> list[str]:
         ratio = r["ratio"]["posercnn"]["median_of_round_ratios"]
         head = (f"Inference, {r['backbone']}, batch {r['batch']}, {r['detections_per_image'][0]} detections/image: "
                 + _both(r, t_inf))
-        lines.append(_ratio_verdict(head, ratio, t_inf))
+        lines.append(_ratio_verdict(head, ratio, t_inf, r["ratio"]["posercnn"].get("per_round", ())))
     for r in result["training"]:
         ratio = r["ratio"]["posercnn"]["median_of_round_ratios"]
         regime = " (at the 64/image cap)" if r["regime"] == "at_cap" else ""
         head = (f"Training step, {r['backbone']}, batch {r['batch']}, {r['pose_rois_per_step']} pose RoIs{regime}: "
                 + _both(r, t_train))
-        lines.append(_ratio_verdict(head, ratio, t_train))
+        lines.append(_ratio_verdict(head, ratio, t_train, r["ratio"]["posercnn"].get("per_round", ())))
     pc = result["pose_coder"]
     ok = pc["speedup"] >= t_coder
     lines.append(f"- PoseCoder, {pc['rois']} RoIs: {pc['speedup']:.0f}x faster than the per-RoI loop "
@@ -1252,7 +1261,8 @@ def verdicts(result: dict[str, Any]) -> list[str]:
         per = _per_detection_ms(result, backbone)
         if per is not None and per[0] > 0:
             ms, det_ms = per
-            lines.append(f"- {backbone}: the pose branch costs {ms:.1f} ms per detection against "
+            lines.append(f"- {backbone}: the pose branch costs about {ms:.1f} ms per detection (the "
+                         f"most-detections row's extra time per detection) against "
                          f"{det_ms:.0f} ms for the detector, so 5 % allows about "
                          f"{0.05 * det_ms / ms:.0f} detections per image on this machine.")
     return lines
