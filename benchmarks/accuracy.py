@@ -303,13 +303,10 @@ def _evaluate(model: torch.nn.Module, dataset: Any, objects: Any, device: torch.
     return out
 
 
-def _shared_step_time(stage_dir: Path, measured: float | None) -> float | None:
-    """The shared stage's mean step time: ``measured`` by the run that trained it (kept in
-    ``step_time.json``), read back by the variants that find it finished."""
+def _legacy_step_time(stage_dir: Path) -> float | None:
+    """A shared stage's mean step time from the ``step_time.json`` that this script wrote before
+    checkpoints kept the step time (commit f8a25fc); ``train()`` reports it for newer stages."""
     path = stage_dir / "step_time.json"
-    if measured is not None:
-        path.write_text(json.dumps({"mean_step_time_s": measured}) + "\n")
-        return measured
     return json.loads(path.read_text())["mean_step_time_s"] if path.exists() else None
 
 
@@ -360,7 +357,8 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
         step_time = _finite(res.mean_step_time_s)
         if i == 0 and BUDGETS[budget].get("shared_detector"):
             _write_detector_weights(Path(cfg.output) / "checkpoint.pt")
-            step_time = _shared_step_time(Path(cfg.output), step_time)
+            if step_time is None:
+                step_time = _legacy_step_time(Path(cfg.output))
         stages.append({"name": Path(cfg.output).name, "trainable": cfg.trainable, "iterations": res.step,
                        "mean_step_time_s": step_time, "final_losses": res.losses,
                        "shared": i == 0 and bool(BUDGETS[budget].get("shared_detector")),
