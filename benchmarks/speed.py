@@ -1208,14 +1208,16 @@ def _markdown_table(header: list[str], rows: list[list[str]]) -> list[str]:
 
 
 def _per_detection_ms(result: dict[str, Any], backbone: str) -> tuple[float, float] | None:
-    """(pose branch ms per detection, detector ms per image), from the two batch-1 inference rows."""
-    rows = sorted((r for r in result["inference"] if r["backbone"] == backbone and r["batch"] == 1),
-                  key=lambda r: r["detections_per_image"][0])
-    if len(rows) < 2 or rows[0]["detections_per_image"][0] == rows[-1]["detections_per_image"][0]:
+    """(pose branch ms per detection, detector ms per image), from the batch-1 inference row with
+    the most detections (``None`` without one).
+
+    One row alone: the difference of two rows' overheads is smaller than this machine's
+    round-to-round noise. The row's fixed costs (a few ms) make this a slight over-estimate.
+    """
+    rows = [r for r in result["inference"] if r["backbone"] == backbone and r["batch"] == 1]
+    if not rows:
         return None
-    hi = rows[-1]
-    # The row with the most detections alone: the difference of two rows' overheads is smaller than
-    # this machine's round-to-round noise. Its fixed costs (a few ms) make this a slight over-estimate.
+    hi = max(rows, key=lambda r: r["detections_per_image"][0])
     extra = hi["wall_ms_per_image"]["posercnn"] - hi["wall_ms_per_image"]["fasterrcnn"]
     return extra / hi["detections_per_image"][0], hi["wall_ms_per_image"]["fasterrcnn"]
 
