@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 from torch import nn
@@ -86,6 +88,53 @@ class TestNonLocalBlock2d:
             expected = reference_forward(block.double(), x.double())
             out = block.float()(x)
         torch.testing.assert_close(out.double(), expected, rtol=1e-4, atol=1e-4)
+
+    @pytest.mark.parametrize("mode, scale", [("embedded_gaussian", 10.0), ("gaussian", 4.0)])
+    def test_sharp_attention_backward_has_no_subnormals_and_the_reference_gradient(self, mode, scale):
+        # The softmax's backward multiplies each weight by a gradient: weights near the smallest
+        # normal float give subnormal products (a 5x slower CPU step). The block floors the
+        # affinities at row max - ln(N) + 2 ln(eps), so no tensor kept for the backward holds a
+        # subnormal, while the gradient stays the float64 loop's.
+        torch.manual_seed(2)
+        block = perturb_W(NonLocalBlock2d(4, inter_channels=4, mode=mode, bn_layer=False))
+        x = scale * torch.randn(1, 4, 5, 5)  # the float64 loop's unshifted exp must not overflow
+        tiny = torch.finfo(torch.float32).tiny
+        with torch.no_grad():
+            q = x.flatten(2) if mode == "gaussian" else block.theta(x).flatten(2)
+            k = x.flatten(2) if mode == "gaussian" else block.phi(x).flatten(2)
+            a = torch.softmax(q.transpose(1, 2) @ k, dim=-1)
+            assert bool(((a > 0) & (a < 1e-20)).any()), "the input does not make near-subnormal weights"
+        saved = []
+
+        def pack(t):
+            saved.append(t.detach().clone())
+            return t
+
+        x32 = x.clone().requires_grad_()
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            out = block(x32)
+        out.square().sum().backward()
+        for t in saved:
+            if t.is_floating_point():
+                assert not bool(((t != 0) & (t.abs() < tiny)).any()), f"subnormal in a saved {list(t.shape)} tensor"
+                assert not bool(((t != 0) & (t.abs() < 1e-20)).any()), f"near-subnormal in {list(t.shape)}"
+        x64 = x.double().requires_grad_()
+        reference_forward(block.double(), x64).square().sum().backward()
+        torch.testing.assert_close(x32.grad.double(), x64.grad, rtol=1e-4, atol=1e-3)
+
+    def test_floor_leaves_a_flat_softmax_unchanged(self):
+        # Affinities within the margin of their row max are not touched: float64, ordinary
+        # features, bit-equal to a plain softmax.
+        torch.manual_seed(4)
+        block = perturb_W(NonLocalBlock2d(4, inter_channels=2, bn_layer=False)).double()
+        x = torch.randn(2, 4, 3, 4, dtype=torch.float64)
+        affinity = block.theta(x).flatten(2).transpose(1, 2) @ block.phi(x).flatten(2)
+        assert torch.equal(block._floored(affinity), affinity)
+        for dtype in (torch.float64, torch.float32, torch.float16, torch.bfloat16):
+            sharp = torch.tensor([[[0.0, -10.0, -1000.0]]], dtype=dtype)
+            margin = math.log(3) - 2 * math.log(torch.finfo(dtype).eps)
+            expected = torch.tensor([[[0.0, -10.0, -margin]]], dtype=dtype)
+            torch.testing.assert_close(block._floored(sharp), expected, msg=str(dtype))
 
     def test_matches_reference_sub_sampled(self):
         torch.manual_seed(1)

@@ -51,10 +51,11 @@ __all__ = [
 def flush_subnormals_to_zero() -> bool:
     """Make this process's CPU arithmetic flush subnormal floats (below ~1.2e-38) to zero.
 
-    Once training sharpens the non-local block's attention, its softmax weights and their
-    gradients are full of subnormals, which x86 CPUs process tens of times slower than normal
-    floats: a pose-only training step on this project's CPU grew from 1.4 to 4.6 s within 100
-    steps. Flushing them changes results by less than 1e-38 per value. The setting is per
+    Sharp softmax attention fills a non-local block's weights and gradients with subnormals, which
+    x86 CPUs process tens of times slower than normal floats: a pose-only training step on this
+    project's CPU grew from 1.4 to 4.6 s within 100 steps. :class:`~torchvision_pose.ops.NonLocalBlock2d`
+    now keeps its own attention clear of them (see its docstring); this flag is the process-wide
+    guard for any other layer. Flushing them changes results by less than 1e-38 per value. The setting is per
     thread and threads inherit it when they start, so ``tvpose`` calls this before any parallel
     work; :func:`~torchvision_pose.engine.run.train` does it for the run and restores the previous
     mode afterwards (which covers its own thread and the threads started meanwhile). No effect on

@@ -6,6 +6,8 @@ self-attention over each RoI's feature map.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor, nn
 
@@ -39,6 +41,14 @@ class NonLocalBlock2d(nn.Module):
     at zero, so a fresh block is the identity and can be inserted into a pretrained network.
     (With batch norm the convolution keeps its default initialisation: zeroing both it and
     ``gamma`` would leave every gradient of ``W`` at zero forever.)
+
+    The softmax modes floor each row of affinities at its maximum minus
+    ``ln(N_j) - 2 ln(eps)`` (``eps`` of the dtype, 37 for float32 and 196 positions) before the
+    softmax. That changes no weight above ``eps^2 / N_j``, so the output is the formula's to the
+    dtype's precision, and it keeps the weights, and the products of the softmax's backward, clear
+    of subnormal floats, which sharp attention otherwise produces and x86 CPUs process several
+    times slower (a 128-RoI training step of a 256-channel block at 14x14 took 5x longer). Floored
+    entries get no gradient.
 
     Args:
         in_channels: channels ``C`` of the input.
@@ -118,13 +128,29 @@ class NonLocalBlock2d(nn.Module):
         if self.mode == "dot_product":
             attention = affinity / key.shape[-1]
         else:
-            attention = torch.softmax(affinity, dim=-1)
-            # Weights below the smallest normal float32, torch.finfo(torch.float32).tiny (subnormals),
-            # add nothing to the output but slow CPU matrix products several-fold once training
-            # sharpens the attention: flush them (a literal, for TorchScript).
-            attention = attention.masked_fill(attention < 1.1754943508222875e-38, 0.0)
-        y = (attention @ value.transpose(1, 2)).transpose(1, 2).reshape(b, self.inter_channels, h, w)
+            attention = torch.softmax(self._floored(affinity), dim=-1)
+        y = (value @ attention.transpose(1, 2)).reshape(b, self.inter_channels, h, w)  # (B, Ci, Ni)
         return self.W(y) + x
+
+    @staticmethod
+    def _floored(affinity: Tensor) -> Tensor:
+        # Raise each row's affinities to at least (row max - m), m = ln(N_j) - 2 ln(eps), before the
+        # softmax. A raised entry's weight was and stays below eps^2 / N_j, so the output moves by
+        # less than eps^2 relative (invisible at the dtype's precision), and the raised entries get
+        # no gradient. Without the floor, sharp attention leaves weights near or below the smallest
+        # normal float (~1e-38 in float32) in the softmax and in its backward, where x86 CPUs take
+        # a microcode assist per operand: a 128-RoI training step of the block ran 5x slower.
+        # eps = 2 ** -bits, bits the mantissa's (torch.finfo is not scriptable).
+        bits = 23
+        if affinity.dtype == torch.float64:
+            bits = 52
+        elif affinity.dtype == torch.float16:
+            bits = 10
+        elif affinity.dtype == torch.bfloat16:
+            bits = 7
+        margin = math.log(affinity.shape[-1]) + 2.0 * bits * math.log(2.0)
+        floor = affinity.detach().amax(dim=-1, keepdim=True) - margin
+        return torch.maximum(affinity, floor)
 
     def extra_repr(self) -> str:
         return (
