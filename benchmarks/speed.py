@@ -371,6 +371,41 @@ def _count_pose_rois(model: nn.Module) -> tuple[list[int], Any]:
     return seen, handle
 
 
+class _PoseTimer:
+    """Wall seconds of the pose branch inside each call of a model, from entering the pose RoI
+    pooling to leaving the pose decoding (a forward pre-hook and a method wrapper on the model).
+
+    The branch's share of a call is measured in the same machine state as the rest of that call,
+    so the overhead it implies, ``total / (total - pose)``, is free of the round-to-round drift
+    that an A/B ratio of two calls carries. It leaves out the pose work outside those two points
+    (checking intrinsics, scaling translations back to the input size), a few ms at most.
+    """
+
+    def __init__(self, model: nn.Module, device: str) -> None:
+        self.samples: list[float] = []
+        self._heads = model.roi_heads
+        self._device = device
+        self._start = 0.0
+        self._handle = self._heads.pose_roi_pool.register_forward_pre_hook(self._enter)
+        original = self._heads._pose_inference
+
+        def timed_inference(*args: Any, **kwargs: Any) -> Any:
+            out = original(*args, **kwargs)
+            _sync(self._device)
+            self.samples.append(time.perf_counter() - self._start)
+            return out
+
+        self._heads._pose_inference = timed_inference  # the instance attribute hides the method
+
+    def _enter(self, _module: nn.Module, _args: Any) -> None:
+        _sync(self._device)
+        self._start = time.perf_counter()
+
+    def close(self) -> None:
+        self._handle.remove()
+        del self._heads._pose_inference
+
+
 def bench_inference(
     backbone: str, models: dict[str, nn.Module], objects: ObjectSet, settings: dict[str, Any], loads: list
 ) -> list[dict[str, Any]]:
@@ -382,33 +417,43 @@ def bench_inference(
     images = {b: make_images(b, settings, device, seed=b) for b in settings["inference_batches"]}
     wall: dict[tuple, list[dict[str, float]]] = defaultdict(list)
     cpu: dict[tuple, list[dict[str, float]]] = defaultdict(list)
+    in_call: dict[tuple, list[dict[str, float]]] = defaultdict(list)
     info: dict[tuple, dict[str, Any]] = {}
+    timers = {v: _PoseTimer(models[v], device) for v in POSE_VARIANTS}
     warmup, repeats = settings["warmup"], settings["repeats"][backbone]
-    for rnd in range(warmup + repeats):
-        loads.append(os.getloadavg())
-        for batch, dets in configs:
-            for m in models.values():
-                m.roi_heads.detections_per_img = dets
-            w_round, c_round, outs = {}, {}, {}
-            for variant in _rotated(VARIANTS, rnd):
-                with torch.inference_mode():
-                    w, c, out = timed(infer_call(models[variant], variant, images[batch], K), device)
-                w_round[variant], c_round[variant], outs[variant] = w, c, out
-            if rnd >= warmup:
-                wall[(batch, dets)].append(w_round)
-                cpu[(batch, dets)].append(c_round)
-            if (batch, dets) not in info:
-                ref = outs["fasterrcnn"]
-                counts = [int(o["boxes"].shape[0]) for o in ref]
-                same = all(
-                    len(outs[v][i]["boxes"]) == counts[i] and torch.equal(outs[v][i]["boxes"], ref[i]["boxes"])
-                    and torch.equal(outs[v][i]["labels"], ref[i]["labels"])
-                    for v in POSE_VARIANTS
-                    for i in range(len(ref))
-                )
-                info[(batch, dets)] = {"detections_per_image": counts, "detections_identical": bool(same)}
-        print(f"  {backbone} inference round {rnd + 1}/{warmup + repeats} done (load {os.getloadavg()[0]:.1f})",
-              flush=True)
+    try:
+        for rnd in range(warmup + repeats):
+            loads.append(os.getloadavg())
+            for batch, dets in configs:
+                for m in models.values():
+                    m.roi_heads.detections_per_img = dets
+                w_round, c_round, pose_round, outs = {}, {}, {}, {}
+                for variant in _rotated(VARIANTS, rnd):
+                    before = len(timers[variant].samples) if variant in timers else 0
+                    with torch.inference_mode():
+                        w, c, out = timed(infer_call(models[variant], variant, images[batch], K), device)
+                    w_round[variant], c_round[variant], outs[variant] = w, c, out
+                    if variant in timers:
+                        pose_round[variant] = sum(timers[variant].samples[before:])
+                if rnd >= warmup:
+                    wall[(batch, dets)].append(w_round)
+                    cpu[(batch, dets)].append(c_round)
+                    in_call[(batch, dets)].append({v: (pose_round[v], w_round[v]) for v in POSE_VARIANTS})
+                if (batch, dets) not in info:
+                    ref = outs["fasterrcnn"]
+                    counts = [int(o["boxes"].shape[0]) for o in ref]
+                    same = all(
+                        len(outs[v][i]["boxes"]) == counts[i] and torch.equal(outs[v][i]["boxes"], ref[i]["boxes"])
+                        and torch.equal(outs[v][i]["labels"], ref[i]["labels"])
+                        for v in POSE_VARIANTS
+                        for i in range(len(ref))
+                    )
+                    info[(batch, dets)] = {"detections_per_image": counts, "detections_identical": bool(same)}
+            print(f"  {backbone} inference round {rnd + 1}/{warmup + repeats} done (load {os.getloadavg()[0]:.1f})",
+                  flush=True)
+    finally:
+        for timer in timers.values():
+            timer.close()
     rows = []
     for batch, dets in configs:
         key = (batch, dets)
@@ -423,11 +468,22 @@ def bench_inference(
                 "wall_ms_per_image": {v: 1e3 * statistics.median(r[v] for r in wall[key]) / batch for v in VARIANTS},
                 "ratio": {v: _ratios(wall[key], v) for v in POSE_VARIANTS},
                 "ratio_cpu": {v: _ratios(cpu[key], v) for v in POSE_VARIANTS},
+                "in_call": {v: _in_call_summary([r[v] for r in in_call[key]], batch) for v in POSE_VARIANTS},
             }
         )
     for m in models.values():
         m.roi_heads.detections_per_img = settings["detections_per_img"]
     return rows
+
+
+def _in_call_summary(rounds: list[tuple[float, float]], batch: int) -> dict[str, Any]:
+    """From (pose branch seconds, call seconds) per round: the branch's share of its own call and
+    the overhead that implies against the same call without it, ``1 / (1 - share)``."""
+    shares = [pose / total for pose, total in rounds]
+    overheads = [1.0 / (1.0 - x) for x in shares]
+    return {"pose_ms_per_image": 1e3 * statistics.median(pose for pose, _ in rounds) / batch,
+            "share": statistics.median(shares), "overhead": statistics.median(overheads),
+            "per_round": [round(x, 4) for x in overheads]}
 
 
 def _cap_jitter(settings: dict[str, Any]) -> int:
@@ -718,38 +774,40 @@ def bench_pose_heads(settings: dict[str, Any], loads: list) -> dict[str, Any]:
 
 
 def _attention_stats(block: nn.Module, x: Tensor) -> dict[str, float] | None:
-    """Affinity range and the share of subnormal ("denormal") float32 entries of the non-local
-    block's softmax attention on ``x`` (embedded-Gaussian mode), recomputed from its layers."""
+    """Affinity range and the share of subnormal ("denormal") and of near-subnormal (< 1e-30)
+    float32 weights of the non-local block's softmax attention on ``x`` (embedded-Gaussian mode),
+    recomputed from its layers, with the plain softmax of the formula and with the block's floor."""
     if getattr(block, "theta", None) is None or getattr(block, "mode", "") != "embedded_gaussian":
         return None
     with torch.inference_mode():
         query = block.theta(x).flatten(2)
         key = block.pool(block.phi(x)).flatten(2)
         affinity = query.transpose(1, 2) @ key
-        attention = torch.softmax(affinity, dim=-1)
-        tiny = torch.finfo(attention.dtype).tiny
-        subnormal = ((attention != 0) & (attention.abs() < tiny)).float().mean().item()
-        value = block.pool(block.g(x)).flatten(2).transpose(1, 2)
-        # The candidate fix: drop the weights below 1e-30 (they cannot matter) before the product.
-        plain = lambda: attention @ value  # noqa: E731
-        masked = lambda: attention.masked_fill(attention < 1e-30, 0.0) @ value  # noqa: E731
-        times: dict[str, list[float]] = defaultdict(list)
-        for rnd in range(4):
-            order = (("plain", plain), ("masked", masked))
-            for name, fn in order if rnd % 2 else order[::-1]:
-                times[name].append(timed(fn, "cpu")[1])
-        return {"affinity_min": affinity.min().item(), "affinity_max": affinity.max().item(),
-                "attention_subnormal_share": subnormal, "attention_zero_share": (attention == 0).float().mean().item(),
-                "attention_value_cpu_ms": 1e3 * statistics.median(times["plain"][1:]),
-                "masked_attention_value_cpu_ms": 1e3 * statistics.median(times["masked"][1:]),
-                "masked_max_abs_diff": (masked() - plain()).abs().max().item()}
+        tiny = torch.finfo(affinity.dtype).tiny
+        out: dict[str, float] = {"affinity_min": affinity.min().item(), "affinity_max": affinity.max().item()}
+        for name, a in (("plain", torch.softmax(affinity, dim=-1)),
+                        ("floored", torch.softmax(block._floored(affinity), dim=-1))):
+            nonzero = a != 0
+            out[f"{name}_subnormal_share"] = (nonzero & (a < tiny)).float().mean().item()
+            out[f"{name}_below_1e-30_share"] = (nonzero & (a < 1e-30)).float().mean().item()
+        out["floored_min_weight"] = torch.softmax(block._floored(affinity), dim=-1).min().item()
+    return out
+
+
+def _unfloored(block: nn.Module) -> nn.Module:
+    """A copy of a non-local block that runs the formula's plain softmax (no affinity floor)."""
+    plain = copy.deepcopy(block)
+    plain._floored = lambda affinity: affinity  # the instance attribute hides the static method
+    return plain
 
 
 def bench_denormals(
     backbone: str, models: dict[str, nn.Module], settings: dict[str, Any], loads: list
 ) -> dict[str, Any]:
-    """The model's own pose head on the model's own pooled features (one image, all detections),
-    with and without flush-to-zero of subnormal floats (``torch.set_flush_denormal``)."""
+    """The model's own pose head on the model's own pooled features (one image, all detections):
+    inference and a forward + backward (training mode), each with torch's default floating-point
+    mode and with flush-to-zero of subnormal floats (``torch.set_flush_denormal``), and the forward +
+    backward also with the non-local block's affinity floor removed (the plain softmax), interleaved."""
     device = settings["device"]
     model = models["posercnn"]
     captured: dict[str, Tensor] = {}
@@ -759,34 +817,58 @@ def bench_denormals(
     with torch.inference_mode():
         model(make_images(1, settings, device, seed=1), intrinsics=intrinsics(settings, device))
     handle.remove()
-    x = captured["x"]
+    x = captured["x"].clone()  # a normal tensor (not an inference one), so autograd can save it
     head = model.roi_heads.pose_head
-    stats = _attention_stats(head.non_local, x) if getattr(head, "has_non_local", False) else None
+    has_nl = bool(getattr(head, "has_non_local", False))
+    stats = _attention_stats(head.non_local, x) if has_nl else None
+    train_head = copy.deepcopy(head).train()
+    plain_head = copy.deepcopy(train_head)
+    if has_nl:
+        plain_head.non_local = _unfloored(plain_head.non_local)
+
+    def infer():
+        with torch.inference_mode():
+            head(x)
+
+    def step(h: nn.Module) -> Callable[[], None]:
+        def run() -> None:
+            h.zero_grad(set_to_none=True)
+            h(x).square().mean().backward()
+        return run
+
+    cases: list[tuple[str, bool, Callable[[], None]]] = [
+        ("inference", False, infer), ("inference", True, infer),
+        ("train", False, step(train_head)), ("train", True, step(train_head)),
+    ]
+    if has_nl:
+        cases += [("train_unfloored", False, step(plain_head)), ("train_unfloored", True, step(plain_head))]
     supported = torch.set_flush_denormal(True)
     torch.set_flush_denormal(False)
-    wall: dict[bool, list[float]] = defaultdict(list)
-    cpu: dict[bool, list[float]] = defaultdict(list)
+    wall: dict[tuple[str, bool], list[float]] = defaultdict(list)
+    cpu: dict[tuple[str, bool], list[float]] = defaultdict(list)
     rounds = settings["warmup"] + settings["repeats"][backbone]
     try:
         for rnd in range(rounds + 1):
             loads.append(os.getloadavg())
-            for flush in ((False, True) if rnd % 2 == 0 else (True, False)):
+            for name, flush, fn in cases if rnd % 2 == 0 else cases[::-1]:
                 torch.set_flush_denormal(flush)
-                with torch.inference_mode():
-                    w, c, _ = timed(lambda: head(x), device)
+                w, c, _ = timed(fn, device)
                 if rnd >= settings["warmup"] + 1:  # one more warm-up: the first call pays for allocations
-                    wall[flush].append(w)
-                    cpu[flush].append(c)
+                    wall[(name, flush)].append(w)
+                    cpu[(name, flush)].append(c)
     finally:
         torch.set_flush_denormal(settings["flush_denormal"])
-    med = lambda d, f: 1e3 * statistics.median(d[f])  # noqa: E731
+    med = lambda d, key: 1e3 * statistics.median(d[key])  # noqa: E731
+    names = sorted({name for name, _, _ in cases})
     return {
         "rois": int(x.shape[0]),
         "flush_denormal_supported": bool(supported),
         "attention": stats,
-        "head_ms": {"default": med(wall, False), "flush_denormal": med(wall, True)},
-        "head_cpu_ms": {"default": med(cpu, False), "flush_denormal": med(cpu, True)},
-        "slowdown_from_subnormals": med(cpu, False) / med(cpu, True),
+        "head_ms": {n: {"default": med(wall, (n, False)), "flush_denormal": med(wall, (n, True))} for n in names},
+        "head_cpu_ms": {n: {"default": med(cpu, (n, False)), "flush_denormal": med(cpu, (n, True))} for n in names},
+        "slowdown_from_subnormals": {n: med(cpu, (n, False)) / med(cpu, (n, True)) for n in names},
+        **({"floor_speedup_train": med(cpu, ("train_unfloored", False)) / med(cpu, ("train", False))}
+           if has_nl else {}),
     }
 
 
@@ -1164,7 +1246,7 @@ def result_rows(result: dict[str, Any]) -> list[list[str]]:
             what += f", {r['detections_per_img_setting']} detections/image"
         rows.append([
             what, f"{ratio:.3f}", f"{r['ratio']['posercnn_no_nl']['median_of_round_ratios']:.3f}",
-            f"{r['ratio_cpu']['posercnn']['median_of_round_ratios']:.3f}",
+            f"{r['ratio_cpu']['posercnn']['median_of_round_ratios']:.3f}", _in_call_cell(r),
             f"<= {t_inf}", "yes" if ratio <= t_inf else "NO",
             *(f"{r['wall_ms_per_image'][v]:.0f}" for v in VARIANTS),
             f"{min(dets)}-{max(dets)}" if min(dets) != max(dets) else str(dets[0]),
@@ -1176,7 +1258,7 @@ def result_rows(result: dict[str, Any]) -> list[list[str]]:
         rows.append([
             _training_what(r), f"{ratio:.3f}",
             f"{r['ratio']['posercnn_no_nl']['median_of_round_ratios']:.3f}",
-            f"{r['ratio_cpu']['posercnn']['median_of_round_ratios']:.3f}",
+            f"{r['ratio_cpu']['posercnn']['median_of_round_ratios']:.3f}", "-",
             f"<= {t_train}", "yes" if ratio <= t_train else "NO",
             *(f"{1e3 * r['wall_s'][v]['median']:.0f}" for v in VARIANTS),
             f"{r['pose_rois_per_step']} pose RoIs",
@@ -1187,7 +1269,7 @@ def result_rows(result: dict[str, Any]) -> list[list[str]]:
     mem = {m["variant"]: f"{m['peak_mb']:.0f} (+{m['increase_mb']:.0f})" for m in memory if m["kind"] == "pose_coder"}
     rows.append([
         f"PoseCoder encode+decode, {pc['rois']} RoIs (speed-up over the loop)", f"{pc['speedup']:.0f}x",
-        f"{pc['speedup_no_validate']:.0f}x (validate=False)", "-", f">= {TARGETS['pose_coder_speedup_min']:.0f}x",
+        f"{pc['speedup_no_validate']:.0f}x (validate=False)", "-", "-", f">= {TARGETS['pose_coder_speedup_min']:.0f}x",
         "yes" if pc["speedup"] >= TARGETS["pose_coder_speedup_min"] else "NO",
         f"{1e3 * pc['loop_s']['median']:.0f} (loop)", f"{1e3 * pc['posecoder_s']['median']:.1f}", "-", "-",
         f"{mem.get('loop', '-')} (loop) / {mem.get('posecoder', '-')}",
@@ -1195,8 +1277,14 @@ def result_rows(result: dict[str, Any]) -> list[list[str]]:
     return rows
 
 
+def _in_call_cell(r: dict[str, Any]) -> str:
+    d = (r.get("in_call") or {}).get("posercnn")
+    return f"{d['overhead']:.3f} ({d['pose_ms_per_image']:.0f} ms)" if d else "-"
+
+
 HEADER = [
-    "what", "ratio posercnn / fasterrcnn", "ratio, no non-local", "ratio of CPU times", "target", "met",
+    "what", "ratio posercnn / fasterrcnn", "ratio, no non-local", "ratio of CPU times",
+    "in-call estimate (pose ms / image)", "target", "met",
     "fasterrcnn ms", "posercnn ms", "no non-local ms", "detections / image", "peak RSS MiB (+run)",
 ]
 
@@ -1212,13 +1300,18 @@ def _per_detection_ms(result: dict[str, Any], backbone: str) -> tuple[float, flo
     the most detections (``None`` without one).
 
     One row alone: the difference of two rows' overheads is smaller than this machine's
-    round-to-round noise. The row's fixed costs (a few ms) make this a slight over-estimate.
+    round-to-round noise. The branch's time is the in-call one where measured (else the row's
+    extra time over the detector); its fixed costs (a few ms) make this a slight over-estimate.
     """
     rows = [r for r in result["inference"] if r["backbone"] == backbone and r["batch"] == 1]
     if not rows:
         return None
     hi = max(rows, key=lambda r: r["detections_per_image"][0])
-    extra = hi["wall_ms_per_image"]["posercnn"] - hi["wall_ms_per_image"]["fasterrcnn"]
+    in_call = (hi.get("in_call") or {}).get("posercnn")
+    if in_call:  # the branch's own time: free of the round-to-round drift of a difference of calls
+        extra = in_call["pose_ms_per_image"]
+    else:
+        extra = hi["wall_ms_per_image"]["posercnn"] - hi["wall_ms_per_image"]["fasterrcnn"]
     return extra / hi["detections_per_image"][0], hi["wall_ms_per_image"]["fasterrcnn"]
 
 
@@ -1246,7 +1339,14 @@ def verdicts(result: dict[str, Any]) -> list[str]:
         ratio = r["ratio"]["posercnn"]["median_of_round_ratios"]
         head = (f"Inference, {r['backbone']}, batch {r['batch']}, {r['detections_per_image'][0]} detections/image: "
                 + _both(r, t_inf))
-        lines.append(_ratio_verdict(head, ratio, t_inf, r["ratio"]["posercnn"].get("per_round", ())))
+        line = _ratio_verdict(head, ratio, t_inf, r["ratio"]["posercnn"].get("per_round", ()))
+        in_call = (r.get("in_call") or {}).get("posercnn")
+        if in_call:
+            ok = in_call["overhead"] <= t_inf
+            line += (f" In-call estimate (the pose branch's share of each posercnn call, {in_call['pose_ms_per_image']:.0f} "
+                     f"ms per image): {in_call['overhead']:.3f}x, rounds {min(in_call['per_round']):.3f}-"
+                     f"{max(in_call['per_round']):.3f}, {'within' if ok else 'over'} the target.")
+        lines.append(line)
     for r in result["training"]:
         ratio = r["ratio"]["posercnn"]["median_of_round_ratios"]
         regime = " (at the 64/image cap)" if r["regime"] == "at_cap" else ""
@@ -1264,7 +1364,7 @@ def verdicts(result: dict[str, Any]) -> list[str]:
         if per is not None and per[0] > 0:
             ms, det_ms = per
             lines.append(f"- {backbone}: the pose branch costs about {ms:.1f} ms per detection (the "
-                         f"most-detections row's extra time per detection) against "
+                         f"most-detections row's pose time per detection) against "
                          f"{det_ms:.0f} ms for the detector, so 5 % allows about "
                          f"{0.05 * det_ms / ms:.0f} detections per image on this machine.")
     return lines
@@ -1333,7 +1433,10 @@ def write_markdown(result: dict[str, Any], path: Path) -> None:
         f"SGD lr {s['lr']}; median of {', '.join(f'{b} {n}' for b, n in s['repeats'].items())} interleaved rounds "
         f"after {s['warmup']} warm-up round(s). Ratios are medians of per-round ratios of wall times "
         "(each round times the three models back to back, in a rotated order); the CPU-time ratio is the "
-        "same for process CPU time, which the other jobs on the machine disturb less.",
+        "same for process CPU time, which the other jobs on the machine disturb less. The in-call estimate "
+        "times the pose branch inside each `posercnn` call (from its RoI pooling to its decoding) and gives "
+        "`call / (call - branch)`: the same ratio measured within one call, free of the drift between calls "
+        "that the A/B ratios carry (it leaves out the few ms of pose work outside the branch).",
         "",
         *_markdown_table(HEADER, result_rows(result)),
         "",
@@ -1405,26 +1508,23 @@ def analysis(result: dict[str, Any]) -> list[str]:
             "FC ~4 MMAC, per `PoseHead`'s docstring) times 100 is several GMAC per image, a large fraction of a "
             "detector at 640x480. The overhead is linear in the detection count"
             + (f": at {few[0]['detections_per_image'][0]} detections per image it is {few_txt}" if few else "")
-            + ". Fixes, all in `torchvision_pose/models` (the lead's files, not this script's):",
+            + ". Fixes, all in `torchvision_pose/models`:",
             "  1. run the branch only on detections that will be used: a `pose_score_thresh` and/or a "
             "`pose_detections_per_img` cap in `PoseRoIHeads` (pose datasets have < 10 objects per image);",
             "  2. a cheaper per-RoI head (existing `PoseHead` arguments, measured in the PoseHead table above, "
             "inference time relative to the default head at equal RoI count: " + _head_summary(result) + ").",
         ]
-    den = [(b, d) for b, d in (result.get("denormals") or {}).items() if d["slowdown_from_subnormals"] > 1.1]
+    den = [(b, d) for b, d in (result.get("denormals") or {}).items()
+           if max(_slowdowns(d).values(), default=1.0) > 1.1]
     if den:
-        worst = max(den, key=lambda bd: bd[1]["slowdown_from_subnormals"])
         out += [
             "",
-            "Subnormal floats: on this CPU the pose head runs "
-            + ", ".join(f"{d['slowdown_from_subnormals']:.2f}x slower ({b})" for b, d in den)
-            + " than with flush-to-zero, because "
-            f"{100 * (worst[1]['attention'] or {}).get('attention_subnormal_share', 0):.0f} % of the non-local "
-            "attention weights are subnormal (section above). Model-side options (in `ops/non_local.py`, not this "
-            "script): zero the attention weights below 1e-30 after the softmax (`attention.masked_fill_(attention "
-            "< 1e-30, 0)`: exact here, faster where subnormals occur, a few ms slower where none do, see the "
-            "section above), or scale the affinity by `inter_channels ** -0.5` (a change of the block's maths); a "
-            "deployment can call `torch.set_flush_denormal(True)` (`--flush-denormal` runs the benchmark so).",
+            "Subnormal floats: with torch's default floating-point mode the pose head still runs slower than "
+            "with flush-to-zero: " + "; ".join(
+                f"{b} " + ", ".join(f"{n} {v:.2f}x" for n, v in _slowdowns(d).items() if v > 1.1) for b, d in den)
+            + " (section above). The non-local block's affinity floor keeps its own attention clear of them, so "
+            "another layer is the cause; a deployment can call `torch.set_flush_denormal(True)` "
+            "(`--flush-denormal` runs the benchmark so).",
         ]
     if missed_train:
         cap = [r for r in result["training"] if r["regime"] == "at_cap"]
@@ -1438,10 +1538,16 @@ def analysis(result: dict[str, Any]) -> list[str]:
                if cap else "")
             + ". Per the profile (run at the cap), the pose branch's backward is most of its cost: RoIAlign's "
             "backward into the FPN maps (`pose_roi_pool`), the non-local block's and the convolutions'. Options "
-            "(the lead's files): a lower `pose_rois_per_image` (e.g. 32, linear saving), `pose_head_channels=128` "
-            "(`conv_channels` in the PoseHead table), and the subnormal fix above.",
+            "(in `torchvision_pose/models`): a lower `pose_rois_per_image` (e.g. 32, linear saving), `pose_head_channels=128` "
+            "(`conv_channels` in the PoseHead table).",
         ]
     return out
+
+
+def _slowdowns(d: dict[str, Any]) -> dict[str, float]:
+    """Default-mode / flush-to-zero CPU time per measured case (older results: inference only)."""
+    slow = d["slowdown_from_subnormals"]
+    return {"inference": float(slow)} if isinstance(slow, (int, float)) else dict(slow)
 
 
 def _denormal_lines(den: dict[str, Any]) -> list[str]:
@@ -1449,36 +1555,41 @@ def _denormal_lines(den: dict[str, Any]) -> list[str]:
         "",
         "## Subnormal floats in the non-local block",
         "",
-        "The model's own `pose_head` on the model's own pooled features (one image, all its detections), "
-        "with torch's default floating-point mode and with `torch.set_flush_denormal(True)` (subnormal "
-        "float32 values flushed to zero), interleaved; CPU milliseconds (one thread):",
+        "The model's own `pose_head` on the model's own pooled features (one image, all its detections): "
+        "inference, and a forward + backward in training mode (loss: mean square of the head's output), "
+        "each with torch's default floating-point mode and with `torch.set_flush_denormal(True)` (subnormal "
+        "float32 values flushed to zero); the forward + backward also with the non-local block's affinity "
+        "floor removed (`unfloored`: the plain softmax of the formula). Interleaved; CPU milliseconds (one "
+        "thread); the weight shares are of the block's softmax attention on these features:",
         "",
-        "| backbone | RoIs | affinity range | attention entries subnormal | head CPU ms | with flush-to-zero "
-        "| slowdown |",
-        "| --- | ---: | --- | ---: | ---: | ---: | ---: |",
+        "| backbone | RoIs | affinity range | weights < 1e-30 (subnormal), plain softmax | with the floor "
+        "| inference ms (flush-to-zero) | train fwd+bwd ms (flush-to-zero) | unfloored train ms (flush-to-zero) "
+        "| floor speed-up, train |",
+        "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
-    fix = []
     for backbone, d in den.items():
         a = d["attention"] or {}
+        ms = d["head_cpu_ms"]
+        if "inference" not in ms:  # results written before the training cases existed
+            ms = {"inference": ms}
         rng = f"{a['affinity_min']:.0f} .. {a['affinity_max']:.0f}" if a else "-"
-        share = f"{100 * a['attention_subnormal_share']:.1f} %" if a else "-"
-        lines.append(f"| {backbone} | {d['rois']} | {rng} | {share} | {d['head_cpu_ms']['default']:.0f} | "
-                     f"{d['head_cpu_ms']['flush_denormal']:.0f} | {d['slowdown_from_subnormals']:.2f}x |")
-        if a:
-            fix.append(f"{backbone} {a['attention_value_cpu_ms']:.0f} -> {a['masked_attention_value_cpu_ms']:.0f} ms "
-                       f"(largest change of the product {a['masked_max_abs_diff']:.1e})")
+        share = lambda k: (f"{100 * a[k + '_below_1e-30_share']:.1f} % ({100 * a[k + '_subnormal_share']:.1f} %)"  # noqa: E731
+                           if a and k + "_below_1e-30_share" in a else "-")
+        cell = lambda n: (f"{ms[n]['default']:.0f} ({ms[n]['flush_denormal']:.0f})" if n in ms else "-")  # noqa: E731
+        speedup = f"{d['floor_speedup_train']:.2f}x" if "floor_speedup_train" in d else "-"
+        lines.append(f"| {backbone} | {d['rois']} | {rng} | {share('plain')} | {share('floored')} | "
+                     f"{cell('inference')} | {cell('train')} | {cell('train_unfloored')} | {speedup} |")
     lines += [
         "",
-        "Without a `1 / sqrt(d)` scale the embedded-Gaussian affinities span hundreds, so the softmax leaves "
-        "many weights between 1e-45 and 1e-38; x86 CPUs take a microcode assist for each such operand, and "
-        "`attention @ value` (and its backward) slow down by the factor above. Untrained FPN features are "
-        "large. With untrained weights the scale of the FPN features is arbitrary (the affinity ranges above "
-        "differ by backbone by orders of magnitude), so how often a trained model hits this is not measured here.",
+        "Without a `1 / sqrt(d)` scale (the paper's block has none) the embedded-Gaussian affinities of large "
+        "features span hundreds or thousands, so a plain softmax leaves many weights between 1e-45 and 1e-30, "
+        "and its backward multiplies them by gradients into the subnormal range, where x86 CPUs take a "
+        "microcode assist per operand. The block floors each affinity row at its maximum minus "
+        "`ln(N) - 2 ln(eps)` before the softmax: no weight above `eps^2 / N` changes, and the floor's "
+        "speed-up column is what that saves in a training step of the head. With untrained weights the scale "
+        "of the FPN features is arbitrary (the affinity ranges above differ by backbone by orders of "
+        "magnitude), so how sharp a trained model's attention gets is not measured here.",
     ]
-    if fix:
-        lines += ["", "`attention @ value` alone, and with the weights below 1e-30 zeroed first "
-                  "(`attention.masked_fill(attention < 1e-30, 0) @ value`, the masking included), CPU ms: "
-                  + "; ".join(fix) + "."]
     return lines
 
 

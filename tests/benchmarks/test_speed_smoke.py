@@ -81,6 +81,15 @@ def test_every_measurement_has_all_models(quick_result):
         # The same detector gives the pose branch exactly the torchvision model's detections.
         assert row["detections_identical"]
         assert min(row["detections_per_image"]) > 0
+        # The in-call timer saw the branch in every call: a share of the call, never all of it.
+        for variant in ("posercnn", "posercnn_no_nl"):
+            in_call = row["in_call"][variant]
+            assert 0 < in_call["share"] < 1 and in_call["overhead"] > 1
+            assert len(in_call["per_round"]) == len(row["wall_s"][variant]["all"])
+            assert in_call["pose_ms_per_image"] < row["wall_ms_per_image"][variant]
+    for backbone, den in result["denormals"].items():
+        assert set(den["head_cpu_ms"]) == {"inference", "train", "train_unfloored"}, backbone
+        assert den["floor_speedup_train"] > 0
     assert all(row["loss_finite"] for row in result["training"])
     coder = result["pose_coder"]
     assert coder["equal_to_1e-6"] and max(coder["max_abs_diff_vs_loop"].values()) <= 1e-6
