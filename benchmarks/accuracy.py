@@ -17,7 +17,9 @@ Variants, trained with the same data, seed and budget, evaluated with ``PoseEval
    (``pose_parameterization="direct"``), no non-local block;
 3. ``roi``: the paper's RoI-normalized rotation and translation/depth codes, no non-local block;
 4. ``roi_nl``: the paper's full model (+ non-local self-attention);
-5. ``roi_nl_sym`` (the symmetric loss on symmetric objects) and ``roi_nl_6d`` (6D rotation output).
+5. ``roi_nl_sym`` (the symmetric loss on symmetric objects) and ``roi_nl_6d`` (6D rotation output);
+6. ``roi_nl_scaled``, not in the paper: the full model with its non-local affinities divided by
+   ``sqrt(d)`` (``non_local_scale=True``), run with every seed like 2-4.
 
 The schedule of a budget (``BUDGETS``) is staged as the demo's: detector and pose head jointly,
 then the pose head alone on many jittered ground-truth RoIs (``docs/training.md``). Each run lives
@@ -75,12 +77,15 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "roi_nl": {"non_local": True},
     "roi_nl_sym": {"non_local": True, "pose_loss": "symmetric"},
     "roi_nl_6d": {"non_local": True, "rotation": "6d"},
+    # Not in the paper: its affinities divided by sqrt(d), as Transformer attention does, to test
+    # whether the unscaled block's nearly one-hot attention is why it adds nothing here.
+    "roi_nl_scaled": {"non_local": True, "model_kwargs": {"non_local_scale": True}},
 }
 #: Variants run with every seed (the comparison the targets ask a spread for); the others run
 #: with the first seed only.
-SEEDED_VARIANTS = ("direct", "roi", "roi_nl")
+SEEDED_VARIANTS = ("direct", "roi", "roi_nl", "roi_nl_scaled")
 #: Run order within a seed: the comparison first.
-ORDER = ("roi_nl", "roi", "direct", "roi_nl_sym", "roi_nl_6d")
+ORDER = ("roi_nl", "roi", "direct", "roi_nl_sym", "roi_nl_6d", "roi_nl_scaled")
 #: The paper's full model (its detector stage is the shared one of a ``shared_detector`` budget).
 FULL_MODEL = "roi_nl"
 DETECTOR_WEIGHTS = "detector_weights.pt"
@@ -218,6 +223,8 @@ def _stage_configs(suite: str, budget_name: str, seed: int, variant: str, work: 
         options = {k: v for k, v in stage.items() if k != "name"}
         values = {**common, **VARIANTS[variant], **options, "output": str(run_dir / stage["name"]),
                   "init": str(init) if init else None}
+        if "model_kwargs" in VARIANTS[variant]:  # added to the budget's, not instead of them
+            values["model_kwargs"] = {**common.get("model_kwargs", {}), **VARIANTS[variant]["model_kwargs"]}
         if i == 0 and budget.get("shared_detector"):
             # One detector per seed, trained with the full model's pose branch; the variants' pose
             # branches start afresh on its weights (detector_weights.pt, written by run_one).
@@ -460,6 +467,15 @@ def target_checks(table: dict[str, dict[str, Any]]) -> list[str]:
     if a_nl and a_no and a_nl["mean"] is not None and a_no["mean"] is not None:
         lines.append(f"- non-local block effect on ADD AUC: {a_nl['mean'] - a_no['mean']:+.1f} points "
                      f"(roi_nl {_fmt(a_nl, 1)}, roi {_fmt(a_no, 1)}; the paper: +3.6)")
+    a_sc = table.get("roi_nl_scaled", {}).get("auc_add")
+    if a_sc and a_no and a_sc["mean"] is not None and a_no["mean"] is not None:
+        rot_sc, rot_no = mean("roi_nl_scaled", "median_rotation_error_deg"), mean("roi", "median_rotation_error_deg")
+        lines.append(f"- the scaled non-local block (not in the paper) on ADD AUC: {a_sc['mean'] - a_no['mean']:+.1f} "
+                     f"points against roi (roi_nl_scaled {_fmt(a_sc, 1)})"
+                     + (f", {a_sc['mean'] - a_nl['mean']:+.1f} against the unscaled roi_nl" if a_nl and a_nl["mean"]
+                        is not None else "")
+                     + (f"; median rotation error {rot_sc:.1f} deg vs roi's {rot_no:.1f}"
+                        if rot_sc is not None and rot_no is not None else ""))
     return lines
 
 

@@ -80,7 +80,7 @@ def test_plan_runs_the_comparison_with_every_seed_and_extras_once():
     acc = _load_module()
     plan = acc.planned_runs([0, 1], list(acc.VARIANTS))
     assert plan == [(0, "roi_nl"), (0, "roi"), (0, "direct"), (0, "roi_nl_sym"), (0, "roi_nl_6d"),
-                    (1, "roi_nl"), (1, "roi"), (1, "direct")]
+                    (0, "roi_nl_scaled"), (1, "roi_nl"), (1, "roi"), (1, "direct"), (1, "roi_nl_scaled")]
     assert acc.planned_runs([3], ["direct"]) == [(3, "direct")]
 
 
@@ -107,6 +107,23 @@ def test_target_checks_say_met_or_missed_by_how_much():
     assert "+1.0 points, spread 2.5 — missed" in acc.target_checks(table)[3]
     table["direct"]["auc_add"] = _row(49.0, None, 1)
     assert "needs two seeds of each" in acc.target_checks(table)[3]
+    assert len(acc.target_checks(table)) == 5  # no scaled variant run: no line for it
+    table["roi_nl_scaled"] = {"auc_add": _row(53.0, 1.0, 2), "median_rotation_error_deg": _row(11.0, 1.0, 2)}
+    table["roi"]["median_rotation_error_deg"] = _row(14.0, 1.0, 2)
+    scaled = acc.target_checks(table)[5]
+    assert "+3.0 points against roi" in scaled and "-2.0 against the unscaled roi_nl" in scaled
+    assert "11.0 deg vs roi's 14.0" in scaled
+
+
+def test_a_variant_adds_its_model_kwargs_to_the_budget_s(tmp_path):
+    acc = _load_module()
+    configs = acc._stage_configs("tabletop", "smoke", 0, "roi_nl_scaled", tmp_path, "cpu")
+    budget = acc.BUDGETS["smoke"]["base"]["model_kwargs"]
+    for cfg in configs:
+        assert cfg.model_kwargs == {**budget, "non_local_scale": True}
+        assert cfg.builder_kwargs()["non_local_scale"] is True and cfg.non_local
+    plain = acc._stage_configs("tabletop", "smoke", 0, "roi_nl", tmp_path, "cpu")
+    assert plain[-1].model_kwargs == budget
 
 
 @pytest.mark.slow

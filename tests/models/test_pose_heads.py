@@ -43,6 +43,12 @@ class TestPoseHead:
         with_nl.eval(), without.eval()
         torch.testing.assert_close(with_nl(x), without(x))
 
+    def test_non_local_scale_reaches_the_block(self):
+        assert small_head(non_local_scale=True).non_local.use_scale
+        assert not small_head().non_local.use_scale
+        with pytest.raises(ValueError, match="non_local_scale=True needs the non-local block"):
+            small_head(non_local=False, non_local_scale=True)
+
     def test_gradient_reaches_non_local_W(self):
         head = small_head().train()
         head(torch.randn(4, 16, 14, 14)).square().sum().backward()

@@ -94,11 +94,14 @@ class TestTraining:
             dict(non_local=False),
             dict(pose_loss="symmetric+corners"),
             dict(pose_parameterization="direct"),
+            dict(non_local_scale=True),
         ],
-        ids=["6d", "class_agnostic", "no_non_local", "symmetric+corners", "direct"],
+        ids=["6d", "class_agnostic", "no_non_local", "symmetric+corners", "direct", "non_local_scale"],
     )
     def test_options(self, objects, kwargs):
         model = tiny_model(objects, **kwargs).train()
+        if "non_local_scale" in kwargs:
+            assert model.roi_heads.pose_head.non_local.use_scale
         losses = model(images(), train_targets(objects))
         assert torch.isfinite(losses["loss_pose"]) and losses["loss_pose"] > 0
         losses["loss_pose"].backward()
@@ -424,9 +427,9 @@ def _script(model):
 
 
 class TestTorchScript:
-    @pytest.mark.parametrize("non_local", [False, True])
-    def test_script_matches_eager(self, objects, non_local):
-        model = tiny_model(objects, non_local=non_local).eval()
+    @pytest.mark.parametrize("non_local, scale", [(False, False), (True, False), (True, True)])
+    def test_script_matches_eager(self, objects, non_local, scale):
+        model = tiny_model(objects, non_local=non_local, non_local_scale=scale).eval()
         scripted = _script(model)
         imgs = images()
         with torch.no_grad(), warnings.catch_warnings():

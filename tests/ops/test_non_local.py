@@ -36,6 +36,8 @@ def reference_forward(block, x):
             if block.mode == "dot_product":
                 weights = f / n_j
             else:
+                if block.use_scale:
+                    f = f / theta_x.shape[1] ** 0.5
                 weights = torch.exp(f) / torch.exp(f).sum()
             y[n, :, i] = sum(weights[j] * g_x[n, :, j] for j in range(n_j))
     return block.W(y.reshape(b, block.inter_channels, h, w)) + x
@@ -136,6 +138,17 @@ class TestNonLocalBlock2d:
             expected = torch.tensor([[[0.0, -10.0, -margin]]], dtype=dtype)
             torch.testing.assert_close(block._floored(sharp), expected, msg=str(dtype))
 
+    @pytest.mark.parametrize("mode", ["embedded_gaussian", "gaussian"])
+    def test_use_scale_matches_reference(self, mode):
+        torch.manual_seed(5)
+        block = perturb_W(NonLocalBlock2d(4, inter_channels=3, mode=mode, bn_layer=False, use_scale=True)).double()
+        x = 3.0 * torch.randn(2, 4, 3, 4, dtype=torch.float64)
+        torch.testing.assert_close(block(x), reference_forward(block, x))
+        unscaled = NonLocalBlock2d(4, inter_channels=3, mode=mode, bn_layer=False).double()
+        unscaled.load_state_dict(block.state_dict())  # no parameter of its own: the same weights
+        assert not torch.allclose(unscaled(x), block(x))
+        assert "use_scale=True" in repr(block) and "use_scale" not in repr(unscaled)
+
     def test_matches_reference_sub_sampled(self):
         torch.manual_seed(1)
         block = perturb_W(NonLocalBlock2d(4, mode="embedded_gaussian", sub_sample=True, bn_layer=False)).double()
@@ -187,6 +200,8 @@ class TestNonLocalBlock2d:
             block(torch.randn(1, 3, 5, 5))
         with pytest.raises(ValueError, match=r"x must have shape \(B, 4, H, W\)"):
             block(torch.randn(4, 5, 5))
+        with pytest.raises(ValueError, match="use_scale applies to the softmax modes"):
+            NonLocalBlock2d(4, mode="dot_product", use_scale=True)
         with pytest.raises(ValueError, match="sub_sample needs at least 2x2 positions"):
             NonLocalBlock2d(4, sub_sample=True)(torch.randn(1, 4, 1, 5))
 

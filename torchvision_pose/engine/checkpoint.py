@@ -284,7 +284,7 @@ _SETTINGS = frozenset({
 
 # Architecture arguments added after checkpoints were first written: a checkpoint without one was
 # built with this value.
-_ADDED_ARCHITECTURE_DEFAULTS = {"pose_parameterization": "roi"}
+_ADDED_ARCHITECTURE_DEFAULTS = {"pose_parameterization": "roi", "non_local_scale": False}
 
 
 def is_architecture_argument(name: str) -> bool:

@@ -70,6 +70,8 @@ class PoseHead(nn.Module):
         non_local_channels: ``inter_channels`` of the non-local block.
         non_local_mode: ``"embedded_gaussian"`` | ``"dot_product"`` | ``"gaussian"``.
         non_local_sub_sample: 2x2 max-pool the non-local keys and values.
+        non_local_scale: scale the non-local affinities by ``1 / sqrt(non_local_channels)``
+            (``NonLocalBlock2d(use_scale=True)``; default off, the paper's formula).
         conv_channels: channels of the strided convolutions.
         num_convs: number of stride-2 convolutions.
         representation_size: length of the output vector.
@@ -97,6 +99,7 @@ class PoseHead(nn.Module):
         non_local_channels: int = 128,
         non_local_mode: str = "embedded_gaussian",
         non_local_sub_sample: bool = False,
+        non_local_scale: bool = False,
         conv_channels: int = 256,
         num_convs: int = 2,
         representation_size: int = 1024,
@@ -109,12 +112,15 @@ class PoseHead(nn.Module):
         _check_positive_int(representation_size, "representation_size")
         if isinstance(num_convs, bool) or not isinstance(num_convs, int) or num_convs < 0:
             raise ValueError(f"num_convs must be a non-negative int, instead got {num_convs!r}")
+        if non_local_scale and not non_local:
+            raise ValueError("non_local_scale=True needs the non-local block, instead got non_local=False")
         self.in_channels = in_channels
         self.resolution = resolution
         self.out_channels = representation_size
 
         self.non_local: nn.Module = (
-            NonLocalBlock2d(in_channels, non_local_channels, mode=non_local_mode, sub_sample=non_local_sub_sample)
+            NonLocalBlock2d(in_channels, non_local_channels, mode=non_local_mode, sub_sample=non_local_sub_sample,
+                            use_scale=non_local_scale)
             if non_local
             else nn.Identity()
         )

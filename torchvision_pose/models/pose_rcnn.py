@@ -117,6 +117,7 @@ def _build_pose_branch(
     pose_parameterization: str,
     non_local: bool,
     non_local_channels: int,
+    non_local_scale: bool,
     pose_head_channels: int,
     pose_representation_size: int,
     class_agnostic_pose: bool,
@@ -147,6 +148,7 @@ def _build_pose_branch(
             resolution,
             non_local=non_local,
             non_local_channels=non_local_channels,
+            non_local_scale=non_local_scale,
             conv_channels=pose_head_channels,
             representation_size=pose_representation_size,
         )
@@ -258,6 +260,8 @@ class PoseRCNN(FasterRCNN):
             the ablation's naive baseline); see :class:`~torchvision_pose.ops.PoseCoder`.
         non_local: use the non-local block in the default head (``False``: the ablation).
         non_local_channels: the non-local block's ``inter_channels``.
+        non_local_scale: divide the non-local affinities by ``sqrt(non_local_channels)``
+            (default ``False``, the paper's formula; see :class:`~torchvision_pose.ops.NonLocalBlock2d`).
         pose_head_channels: channels of the head's strided convolutions.
         pose_representation_size: the head's output length.
         class_agnostic_pose: one pose code for all classes instead of one per class.
@@ -292,6 +296,7 @@ class PoseRCNN(FasterRCNN):
         pose_parameterization: str = "roi",
         non_local: bool = True,
         non_local_channels: int = 128,
+        non_local_scale: bool = False,
         pose_head_channels: int = 256,
         pose_representation_size: int = 1024,
         class_agnostic_pose: bool = False,
@@ -332,6 +337,7 @@ class PoseRCNN(FasterRCNN):
             pose_parameterization=pose_parameterization,
             non_local=non_local,
             non_local_channels=non_local_channels,
+            non_local_scale=non_local_scale,
             pose_head_channels=pose_head_channels,
             pose_representation_size=pose_representation_size,
             class_agnostic_pose=class_agnostic_pose,
@@ -547,6 +553,7 @@ def add_pose_head(
     pose_parameterization: str = "roi",
     non_local: bool = True,
     non_local_channels: int = 128,
+    non_local_scale: bool = False,
     pose_head_channels: int = 256,
     pose_representation_size: int = 1024,
     class_agnostic_pose: bool = False,
@@ -606,6 +613,7 @@ def add_pose_head(
         pose_parameterization=pose_parameterization,
         non_local=non_local,
         non_local_channels=non_local_channels,
+        non_local_scale=non_local_scale,
         pose_head_channels=pose_head_channels,
         pose_representation_size=pose_representation_size,
         class_agnostic_pose=class_agnostic_pose,

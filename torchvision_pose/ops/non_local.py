@@ -57,6 +57,10 @@ class NonLocalBlock2d(nn.Module):
         sub_sample: 2x2 max-pool the ``phi`` and ``g`` branches (the keys and values), which
             quarters the cost of the attention.
         bn_layer: add batch norm after ``W``.
+        use_scale: divide the affinities of the softmax modes by ``sqrt(d)``, ``d`` the channels of
+            ``theta`` (``inter_channels``; ``in_channels`` in ``"gaussian"`` mode), as Transformer
+            attention and several non-local implementations do. The paper's formula, and the
+            default, has no scale; without it, large features make the attention nearly one-hot.
 
     Shape:
         - input: ``(B, C, H, W)``
@@ -76,6 +80,7 @@ class NonLocalBlock2d(nn.Module):
         mode: str = "embedded_gaussian",
         sub_sample: bool = False,
         bn_layer: bool = True,
+        use_scale: bool = False,
     ) -> None:
         super().__init__()
         _check_positive_int(in_channels, "in_channels")
@@ -88,6 +93,10 @@ class NonLocalBlock2d(nn.Module):
         self.inter_channels = inter_channels
         self.mode = mode
         self.sub_sample = bool(sub_sample)
+        if use_scale and mode == "dot_product":
+            raise ValueError("use_scale applies to the softmax modes ('embedded_gaussian', 'gaussian'), "
+                             "instead got mode='dot_product'")
+        self.use_scale = bool(use_scale)
 
         self.g = nn.Conv2d(in_channels, inter_channels, kernel_size=1)
         if mode == "gaussian":
@@ -125,6 +134,8 @@ class NonLocalBlock2d(nn.Module):
             query = self.theta(x).flatten(2)
             key = self.pool(self.phi(x)).flatten(2)
         affinity = query.transpose(1, 2) @ key  # (B, Ni, Nj)
+        if self.use_scale:
+            affinity = affinity * (query.shape[1] ** -0.5)
         if self.mode == "dot_product":
             attention = affinity / key.shape[-1]
         else:
@@ -155,5 +166,5 @@ class NonLocalBlock2d(nn.Module):
     def extra_repr(self) -> str:
         return (
             f"in_channels={self.in_channels}, inter_channels={self.inter_channels}, mode={self.mode!r}, "
-            f"sub_sample={self.sub_sample}"
+            f"sub_sample={self.sub_sample}" + (", use_scale=True" if self.use_scale else "")
         )
