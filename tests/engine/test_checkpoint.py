@@ -147,6 +147,14 @@ def test_checkpoint_from_before_pose_parameterization_reads_as_roi():
         check_compatible(ckpt, builder_kwargs={**ckpt["builder_kwargs"], "pose_parameterization": "direct"})
 
 
+def test_checkpoint_from_before_non_local_scale_reads_as_unscaled():
+    ckpt = _ckpt(rotation="quat")
+    assert "non_local_scale" not in ckpt["builder_kwargs"]
+    check_compatible(ckpt, builder_kwargs={**ckpt["builder_kwargs"], "non_local_scale": False})
+    with pytest.raises(IncompatibleCheckpointError, match="non_local_scale=False instead of True"):
+        check_compatible(ckpt, builder_kwargs={**ckpt["builder_kwargs"], "non_local_scale": True})
+
+
 def test_rng_state_round_trip_through_a_file(tmp_path):
     state = capture_rng_state()
     expected = (torch.rand(3), np.random.rand(2), random.random())
