@@ -145,12 +145,7 @@ class NonLocalBlock2d(nn.Module):
 
     @staticmethod
     def _floored(affinity: Tensor) -> Tensor:
-        # Raise each row's affinities to at least (row max - m), m = ln(N_j) - 2 ln(eps), before the
-        # softmax. A raised entry's weight was and stays below eps^2 / N_j, so the output moves by
-        # less than eps^2 relative (invisible at the dtype's precision), and the raised entries get
-        # no gradient. Without the floor, sharp attention leaves weights near or below the smallest
-        # normal float (~1e-38 in float32) in the softmax and in its backward, where x86 CPUs take
-        # a microcode assist per operand: a 128-RoI training step of the block ran 5x slower.
+        # Each row raised to at least (row max - ln(N_j) + 2 ln(eps)): see the class docstring.
         # eps = 2 ** -bits, bits the mantissa's (torch.finfo is not scriptable).
         bits = 23
         if affinity.dtype == torch.float64:
