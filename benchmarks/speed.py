@@ -783,6 +783,8 @@ def _attention_stats(block: nn.Module, x: Tensor) -> dict[str, float] | None:
         query = block.theta(x).flatten(2)
         key = block.pool(block.phi(x)).flatten(2)
         affinity = query.transpose(1, 2) @ key
+        if getattr(block, "use_scale", False):
+            affinity = affinity * query.shape[1] ** -0.5
         tiny = torch.finfo(affinity.dtype).tiny
         out: dict[str, float] = {"affinity_min": affinity.min().item(), "affinity_max": affinity.max().item()}
         for name, a in (("plain", torch.softmax(affinity, dim=-1)),
@@ -790,85 +792,95 @@ def _attention_stats(block: nn.Module, x: Tensor) -> dict[str, float] | None:
             nonzero = a != 0
             out[f"{name}_subnormal_share"] = (nonzero & (a < tiny)).float().mean().item()
             out[f"{name}_below_1e-30_share"] = (nonzero & (a < 1e-30)).float().mean().item()
-        out["floored_min_weight"] = torch.softmax(block._floored(affinity), dim=-1).min().item()
     return out
 
 
-def _unfloored(block: nn.Module) -> nn.Module:
-    """A copy of a non-local block that runs the formula's plain softmax (no affinity floor)."""
-    plain = copy.deepcopy(block)
-    plain._floored = lambda affinity: affinity  # the instance attribute hides the static method
+def _unfloored(head: nn.Module) -> nn.Module:
+    """A copy of a pose head whose non-local block runs the formula's plain softmax (no floor)."""
+    plain = copy.deepcopy(head)
+    if getattr(plain, "has_non_local", False):
+        plain.non_local._floored = lambda affinity: affinity  # the instance attribute hides the static method
     return plain
 
 
-def bench_denormals(
-    backbone: str, models: dict[str, nn.Module], settings: dict[str, Any], loads: list
-) -> dict[str, Any]:
-    """The model's own pose head on the model's own pooled features (one image, all detections):
-    inference and a forward + backward (training mode), each with torch's default floating-point
-    mode and with flush-to-zero of subnormal floats (``torch.set_flush_denormal``), and the forward +
-    backward also with the non-local block's affinity floor removed (the plain softmax), interleaved."""
-    device = settings["device"]
-    model = models["posercnn"]
+def _pose_features(model: nn.Module, images: list[Tensor], targets: Any, intrinsics_: Tensor | None) -> Tensor:
+    """The pose RoI pooler's output in one forward of ``model`` (as it is: eval or train mode)."""
     captured: dict[str, Tensor] = {}
     handle = model.roi_heads.pose_roi_pool.register_forward_hook(
-        lambda _m, _a, out: captured.__setitem__("x", out.clone())
+        lambda _m, _a, out: captured.__setitem__("x", out.detach().clone())
     )
-    with torch.inference_mode():
-        model(make_images(1, settings, device, seed=1), intrinsics=intrinsics(settings, device))
-    handle.remove()
-    x = captured["x"].clone()  # a normal tensor (not an inference one), so autograd can save it
-    head = model.roi_heads.pose_head
-    has_nl = bool(getattr(head, "has_non_local", False))
-    stats = _attention_stats(head.non_local, x) if has_nl else None
-    train_head = copy.deepcopy(head).train()
-    plain_head = copy.deepcopy(train_head)
-    if has_nl:
-        plain_head.non_local = _unfloored(plain_head.non_local)
+    try:
+        with torch.no_grad():
+            model(images, targets) if intrinsics_ is None else model(images, intrinsics=intrinsics_)
+    finally:
+        handle.remove()
+    return captured["x"].clone()  # a normal tensor (not an inference one), so autograd can save it
 
-    def infer():
-        with torch.inference_mode():
-            head(x)
+
+def bench_denormals(
+    backbone: str, models: dict[str, nn.Module], objects: ObjectSet, settings: dict[str, Any], loads: list
+) -> dict[str, Any]:
+    """The model's own pose head on the model's own pooled features, at inference (one image, all
+    its detections; forward only) and in training (a training forward's pose RoIs at the
+    ``pose_rois_per_image`` cap; forward + backward), each with the non-local block as it is and
+    with its affinity floor removed (the plain softmax), and each with torch's default
+    floating-point mode and with flush-to-zero of subnormal floats (``torch.set_flush_denormal``),
+    interleaved."""
+    device = settings["device"]
+    model = models["posercnn"]
+    x_inf = _pose_features(model, make_images(1, settings, device, seed=1), None, intrinsics(settings, device))
+    train_model = copy.deepcopy(model).train()
+    train_model.roi_heads.pose_gt_jitter = _cap_jitter(settings)
+    n = settings["train_batch"]
+    targets, _ = make_targets(n, objects, settings, device, seed=100)
+    torch.manual_seed(0)
+    x_train = _pose_features(train_model, make_images(n, settings, device, seed=100), targets, None)
+    del train_model
+    heads = {"floored": model.roi_heads.pose_head}
+    heads["unfloored"] = _unfloored(heads["floored"])
+    train_heads = {k: copy.deepcopy(h).train() for k, h in heads.items()}
+    has_nl = bool(getattr(heads["floored"], "has_non_local", False))
+
+    def infer(h: nn.Module) -> Callable[[], None]:
+        def run() -> None:
+            with torch.inference_mode():
+                h(x_inf)
+        return run
 
     def step(h: nn.Module) -> Callable[[], None]:
         def run() -> None:
             h.zero_grad(set_to_none=True)
-            h(x).square().mean().backward()
+            h(x_train).square().mean().backward()
         return run
 
-    cases: list[tuple[str, bool, Callable[[], None]]] = [
-        ("inference", False, infer), ("inference", True, infer),
-        ("train", False, step(train_head)), ("train", True, step(train_head)),
-    ]
-    if has_nl:
-        cases += [("train_unfloored", False, step(plain_head)), ("train_unfloored", True, step(plain_head))]
+    cases = [(phase, floor, flush, (infer if phase == "inference" else step)(
+        (heads if phase == "inference" else train_heads)[floor]))
+        for phase in ("inference", "train") for floor in ("floored", "unfloored") for flush in (False, True)]
     supported = torch.set_flush_denormal(True)
     torch.set_flush_denormal(False)
-    wall: dict[tuple[str, bool], list[float]] = defaultdict(list)
-    cpu: dict[tuple[str, bool], list[float]] = defaultdict(list)
+    cpu: dict[tuple[str, str, bool], list[float]] = defaultdict(list)
     rounds = settings["warmup"] + settings["repeats"][backbone]
     try:
         for rnd in range(rounds + 1):
             loads.append(os.getloadavg())
-            for name, flush, fn in cases if rnd % 2 == 0 else cases[::-1]:
+            for phase, floor, flush, fn in cases if rnd % 2 == 0 else cases[::-1]:
                 torch.set_flush_denormal(flush)
-                w, c, _ = timed(fn, device)
+                _, c, _ = timed(fn, device)
                 if rnd >= settings["warmup"] + 1:  # one more warm-up: the first call pays for allocations
-                    wall[(name, flush)].append(w)
-                    cpu[(name, flush)].append(c)
+                    cpu[(phase, floor, flush)].append(c)
     finally:
         torch.set_flush_denormal(settings["flush_denormal"])
-    med = lambda d, key: 1e3 * statistics.median(d[key])  # noqa: E731
-    names = sorted({name for name, _, _ in cases})
+    med = lambda key: 1e3 * statistics.median(cpu[key])  # noqa: E731
+    phases = ("inference", "train")
     return {
-        "rois": int(x.shape[0]),
+        "rois": {"inference": int(x_inf.shape[0]), "train": int(x_train.shape[0])},
         "flush_denormal_supported": bool(supported),
-        "attention": stats,
-        "head_ms": {n: {"default": med(wall, (n, False)), "flush_denormal": med(wall, (n, True))} for n in names},
-        "head_cpu_ms": {n: {"default": med(cpu, (n, False)), "flush_denormal": med(cpu, (n, True))} for n in names},
-        "slowdown_from_subnormals": {n: med(cpu, (n, False)) / med(cpu, (n, True)) for n in names},
-        **({"floor_speedup_train": med(cpu, ("train_unfloored", False)) / med(cpu, ("train", False))}
-           if has_nl else {}),
+        "attention": {"inference": _attention_stats(heads["floored"].non_local, x_inf) if has_nl else None,
+                      "train": _attention_stats(heads["floored"].non_local, x_train) if has_nl else None},
+        "cpu_ms": {p: {f: {"default": med((p, f, False)), "flush_denormal": med((p, f, True))}
+                       for f in ("floored", "unfloored")} for p in phases},
+        "slowdown_from_subnormals": {p: med((p, "floored", False)) / med((p, "floored", True)) for p in phases},
+        "floor_speedup": {p: med((p, "unfloored", False)) / med((p, "floored", False)) for p in phases},
     }
 
 
@@ -1522,9 +1534,8 @@ def analysis(result: dict[str, Any]) -> list[str]:
             "Subnormal floats: with torch's default floating-point mode the pose head still runs slower than "
             "with flush-to-zero: " + "; ".join(
                 f"{b} " + ", ".join(f"{n} {v:.2f}x" for n, v in _slowdowns(d).items() if v > 1.1) for b, d in den)
-            + " (section above). The non-local block's affinity floor keeps its own attention clear of them, so "
-            "another layer is the cause; a deployment can call `torch.set_flush_denormal(True)` "
-            "(`--flush-denormal` runs the benchmark so).",
+            + " (section above); a deployment can call `torch.set_flush_denormal(True)` (`--flush-denormal` runs "
+            "the benchmark so).",
         ]
     if missed_train:
         cap = [r for r in result["training"] if r["regime"] == "at_cap"]
@@ -1545,9 +1556,12 @@ def analysis(result: dict[str, Any]) -> list[str]:
 
 
 def _slowdowns(d: dict[str, Any]) -> dict[str, float]:
-    """Default-mode / flush-to-zero CPU time per measured case (older results: inference only)."""
+    """The model's own default-mode / flush-to-zero CPU time per phase (older results: inference
+    only)."""
     slow = d["slowdown_from_subnormals"]
-    return {"inference": float(slow)} if isinstance(slow, (int, float)) else dict(slow)
+    if isinstance(slow, (int, float)):
+        return {"inference": float(slow)}
+    return {k: v for k, v in slow.items() if k in ("inference", "train")}
 
 
 def _denormal_lines(den: dict[str, Any]) -> list[str]:
@@ -1555,40 +1569,44 @@ def _denormal_lines(den: dict[str, Any]) -> list[str]:
         "",
         "## Subnormal floats in the non-local block",
         "",
-        "The model's own `pose_head` on the model's own pooled features (one image, all its detections): "
-        "inference, and a forward + backward in training mode (loss: mean square of the head's output), "
-        "each with torch's default floating-point mode and with `torch.set_flush_denormal(True)` (subnormal "
-        "float32 values flushed to zero); the forward + backward also with the non-local block's affinity "
-        "floor removed (`unfloored`: the plain softmax of the formula). Interleaved; CPU milliseconds (one "
-        "thread); the weight shares are of the block's softmax attention on these features:",
+        "The model's own `pose_head` on the model's own pooled features: at inference one image's detections "
+        "(forward), in training the pose RoIs of one training forward at the `pose_rois_per_image` cap "
+        "(forward + backward, loss the mean square of the head's output). Each with the non-local block as it "
+        "is and with its affinity floor removed (`unfloored`: the formula's plain softmax), each with torch's "
+        "default floating-point mode and with `torch.set_flush_denormal(True)` (subnormal floats flushed to "
+        "zero), interleaved; CPU milliseconds (one thread). The weight shares are of the block's softmax "
+        "attention on the same features:",
         "",
-        "| backbone | RoIs | affinity range | weights < 1e-30 (subnormal), plain softmax | with the floor "
-        "| inference ms (flush-to-zero) | train fwd+bwd ms (flush-to-zero) | unfloored train ms (flush-to-zero) "
-        "| floor speed-up, train |",
-        "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| backbone | features | RoIs | affinity range | weights < 1e-30 (subnormal), plain softmax | with the floor "
+        "| head ms (flush-to-zero) | unfloored head ms (flush-to-zero) | the floor's speed-up |",
+        "| --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: |",
     ]
     for backbone, d in den.items():
-        a = d["attention"] or {}
-        ms = d["head_cpu_ms"]
-        if "inference" not in ms:  # results written before the training cases existed
-            ms = {"inference": ms}
-        rng = f"{a['affinity_min']:.0f} .. {a['affinity_max']:.0f}" if a else "-"
-        share = lambda k: (f"{100 * a[k + '_below_1e-30_share']:.1f} % ({100 * a[k + '_subnormal_share']:.1f} %)"  # noqa: E731
-                           if a and k + "_below_1e-30_share" in a else "-")
-        cell = lambda n: (f"{ms[n]['default']:.0f} ({ms[n]['flush_denormal']:.0f})" if n in ms else "-")  # noqa: E731
-        speedup = f"{d['floor_speedup_train']:.2f}x" if "floor_speedup_train" in d else "-"
-        lines.append(f"| {backbone} | {d['rois']} | {rng} | {share('plain')} | {share('floored')} | "
-                     f"{cell('inference')} | {cell('train')} | {cell('train_unfloored')} | {speedup} |")
+        if "cpu_ms" not in d:  # results written before the floor existed: inference, default vs flush-to-zero
+            ms = d["head_cpu_ms"]
+            lines.append(f"| {backbone} | inference | {d['rois']} | - | - | - | {ms['default']:.0f} "
+                         f"({ms['flush_denormal']:.0f}) | - | - |")
+            continue
+        for phase, label in (("inference", "inference"), ("train", "training, at the cap")):
+            a = d["attention"][phase] or {}
+            rng = f"{a['affinity_min']:.0f} .. {a['affinity_max']:.0f}" if a else "-"
+            share = lambda k: (f"{100 * a[k + '_below_1e-30_share']:.1f} % ({100 * a[k + '_subnormal_share']:.1f} %)"  # noqa: E731
+                               if a else "-")
+            ms = d["cpu_ms"][phase]
+            cell = lambda f: f"{ms[f]['default']:.0f} ({ms[f]['flush_denormal']:.0f})"  # noqa: E731
+            lines.append(f"| {backbone} | {label} | {d['rois'][phase]} | {rng} | {share('plain')} | "
+                         f"{share('floored')} | {cell('floored')} | {cell('unfloored')} | "
+                         f"{d['floor_speedup'][phase]:.2f}x |")
     lines += [
         "",
         "Without a `1 / sqrt(d)` scale (the paper's block has none) the embedded-Gaussian affinities of large "
         "features span hundreds or thousands, so a plain softmax leaves many weights between 1e-45 and 1e-30, "
         "and its backward multiplies them by gradients into the subnormal range, where x86 CPUs take a "
         "microcode assist per operand. The block floors each affinity row at its maximum minus "
-        "`ln(N) - 2 ln(eps)` before the softmax: no weight above `eps^2 / N` changes, and the floor's "
-        "speed-up column is what that saves in a training step of the head. With untrained weights the scale "
-        "of the FPN features is arbitrary (the affinity ranges above differ by backbone by orders of "
-        "magnitude), so how sharp a trained model's attention gets is not measured here.",
+        "`ln(N) - 2 ln(eps)` before the softmax: no weight above `eps^2 / N` changes, and the last column is "
+        "what that saves. With untrained weights the scale of the FPN features is arbitrary (the affinity "
+        "ranges above differ by backbone by orders of magnitude), so how sharp a trained model's attention "
+        "gets is not measured here.",
     ]
     return lines
 
@@ -1713,7 +1731,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "build", lambda: builder_check(backbone, objects, settings, models["posercnn"])
         )
         result["inference"] += run("inference", lambda: bench_inference(backbone, models, objects, settings, loads))
-        result["denormals"][backbone] = run("denormals", lambda: bench_denormals(backbone, models, settings, loads))
+        result["denormals"][backbone] = run(
+            "denormals", lambda: bench_denormals(backbone, models, objects, settings, loads)
+        )
         if settings["profile"]:
             result["profile"][backbone] = run("profile", lambda: bench_profile(backbone, models, objects, settings))
         result["training"] += run("training", lambda: bench_training(backbone, models, objects, settings, loads))

@@ -88,8 +88,12 @@ def test_every_measurement_has_all_models(quick_result):
             assert len(in_call["per_round"]) == len(row["wall_s"][variant]["all"])
             assert in_call["pose_ms_per_image"] < row["wall_ms_per_image"][variant]
     for backbone, den in result["denormals"].items():
-        assert set(den["head_cpu_ms"]) == {"inference", "train", "train_unfloored"}, backbone
-        assert den["floor_speedup_train"] > 0
+        assert set(den["cpu_ms"]) == {"inference", "train"}, backbone
+        assert all(set(d) == {"floored", "unfloored"} for d in den["cpu_ms"].values())
+        assert den["rois"]["train"] == 64 * result["settings"]["train_batch"]  # at the cap
+        assert set(den["floor_speedup"]) == {"inference", "train"}
+        # the floor leaves no weight below 1e-30 (float32), whatever the plain softmax gives
+        assert den["attention"]["train"]["floored_below_1e-30_share"] == 0.0
     assert all(row["loss_finite"] for row in result["training"])
     coder = result["pose_coder"]
     assert coder["equal_to_1e-6"] and max(coder["max_abs_diff_vs_loop"].values()) <= 1e-6
