@@ -6,6 +6,7 @@ from torch import nn
 from torch.autograd import gradcheck
 
 from torchvision_pose.ops import NonLocalBlock2d
+from torchvision_pose.ops.non_local import _floor_affinities
 
 MODES = ["embedded_gaussian", "dot_product", "gaussian"]
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -76,9 +77,10 @@ class TestNonLocalBlock2d:
         expected = reference_forward(block, x)
         torch.testing.assert_close(block.to(device)(x.to(device)).cpu(), expected)
 
-    def test_sharp_attention_flushes_subnormal_weights_without_changing_the_output(self):
-        # Large features make a softmax with subnormal float32 weights (0 < a < 1.2e-38); those are
-        # flushed to zero (they slow CPU matmuls), which must leave the output as the float64 loop's.
+    def test_sharp_attention_keeps_the_float64_output(self):
+        # Large features make a plain softmax with subnormal float32 weights (0 < a < 1.2e-38); the
+        # block's floor lifts them (they slow CPU matmuls), which must leave the output as the
+        # float64 loop's.
         torch.manual_seed(2)
         block = perturb_W(NonLocalBlock2d(4, inter_channels=4, bn_layer=False))
         x = 10.0 * torch.randn(1, 4, 5, 5)
@@ -131,12 +133,39 @@ class TestNonLocalBlock2d:
         block = perturb_W(NonLocalBlock2d(4, inter_channels=2, bn_layer=False)).double()
         x = torch.randn(2, 4, 3, 4, dtype=torch.float64)
         affinity = block.theta(x).flatten(2).transpose(1, 2) @ block.phi(x).flatten(2)
-        assert torch.equal(block._floored(affinity), affinity)
+        assert torch.equal(_floor_affinities(affinity), affinity)
+        torch.testing.assert_close(block.affinity(x), affinity)
         for dtype in (torch.float64, torch.float32, torch.float16, torch.bfloat16):
             sharp = torch.tensor([[[0.0, -10.0, -1000.0]]], dtype=dtype)
             margin = math.log(3) - 2 * math.log(torch.finfo(dtype).eps)
             expected = torch.tensor([[[0.0, -10.0, -margin]]], dtype=dtype)
-            torch.testing.assert_close(block._floored(sharp), expected, msg=str(dtype))
+            torch.testing.assert_close(_floor_affinities(sharp), expected, msg=str(dtype))
+
+    @pytest.mark.parametrize("mode", MODES)
+    def test_attention_is_the_weights_of_the_output(self, mode):
+        # attention(x) is what forward applies: rows of the softmax modes sum to 1, and the output
+        # is W(g(x) @ attention^T) + x, checked against the float64 loop.
+        torch.manual_seed(6)
+        block = perturb_W(NonLocalBlock2d(4, inter_channels=3, mode=mode, bn_layer=False)).double()
+        x = torch.randn(2, 4, 3, 5, dtype=torch.float64)
+        a = block.attention(x)
+        assert a.shape == (2, 15, 15)
+        if mode != "dot_product":
+            torch.testing.assert_close(a.sum(-1), torch.ones(2, 15, dtype=torch.float64))
+        y = (block.g(x).flatten(2) @ a.transpose(1, 2)).reshape(2, 3, 3, 5)
+        torch.testing.assert_close(block.W(y) + x, reference_forward(block, x))
+
+    def test_floor_affinities_off_is_the_plain_softmax(self):
+        torch.manual_seed(2)
+        block = NonLocalBlock2d(4, inter_channels=4, bn_layer=False)
+        x = 10.0 * torch.randn(1, 4, 5, 5)
+        plain = NonLocalBlock2d(4, inter_channels=4, bn_layer=False, floor_affinities=False)
+        plain.load_state_dict(block.state_dict())
+        with torch.no_grad():
+            expected = torch.softmax(block.affinity(x), dim=-1)
+            assert torch.equal(plain.attention(x), expected)
+            assert bool((expected < 1e-30).any()) and not bool((block.attention(x) < 1e-30).any())
+        assert "floor_affinities=False" in repr(plain) and "floor_affinities" not in repr(block)
 
     @pytest.mark.parametrize("mode", ["embedded_gaussian", "gaussian"])
     def test_use_scale_matches_reference(self, mode):
@@ -200,6 +229,8 @@ class TestNonLocalBlock2d:
             block(torch.randn(1, 3, 5, 5))
         with pytest.raises(ValueError, match=r"x must have shape \(B, 4, H, W\)"):
             block(torch.randn(4, 5, 5))
+        with pytest.raises(TypeError, match="use_scale must be a bool, instead got 1"):
+            NonLocalBlock2d(4, use_scale=1)
         with pytest.raises(ValueError, match="use_scale applies to the softmax modes"):
             NonLocalBlock2d(4, mode="dot_product", use_scale=True)
         with pytest.raises(ValueError, match="sub_sample needs at least 2x2 positions"):

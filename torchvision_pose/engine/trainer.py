@@ -54,7 +54,7 @@ def flush_subnormals_to_zero() -> bool:
     Sharp softmax attention fills a non-local block's weights and gradients with subnormals, which
     x86 CPUs process tens of times slower than normal floats: a pose-only training step on this
     project's CPU grew from 1.4 to 4.6 s within 100 steps. :class:`~torchvision_pose.ops.NonLocalBlock2d`
-    now keeps its own attention clear of them (see its docstring); this flag is the process-wide
+    keeps its own attention clear of them (its ``floor_affinities``); this flag is the process-wide
     guard for any other layer. Flushing them changes results by less than 1e-38 per value. The setting is per
     thread and threads inherit it when they start, so ``tvpose`` calls this before any parallel
     work; :func:`~torchvision_pose.engine.run.train` does it for the run and restores the previous

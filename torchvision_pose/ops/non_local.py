@@ -16,6 +16,26 @@ __all__ = ["NonLocalBlock2d"]
 _MODES = ("embedded_gaussian", "dot_product", "gaussian")
 
 
+def _floor_affinities(affinity: Tensor) -> Tensor:
+    """Each row of ``affinity`` raised to at least ``max + 2 ln(eps) - ln(N_j)`` (see
+    :class:`NonLocalBlock2d`); the raised entries get no gradient."""
+    # eps = 2 ** -bits, bits the mantissa's (torch.finfo is not scriptable).
+    bits = 23
+    if affinity.dtype == torch.float64:
+        bits = 52
+    elif affinity.dtype == torch.float16:
+        bits = 10
+    elif affinity.dtype == torch.bfloat16:
+        bits = 7
+    margin = math.log(affinity.shape[-1]) + 2.0 * bits * math.log(2.0)
+    floor = affinity.detach().amax(dim=-1, keepdim=True) - margin
+    if affinity.requires_grad:
+        # where's backward keeps a boolean mask (maximum's and clamp's keep the affinities) and
+        # runs faster; without autograd, clamp is the faster forward.
+        return torch.where(affinity < floor, floor, affinity)
+    return affinity.clamp(min=floor)
+
+
 def _check_positive_int(value: object, name: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
         raise ValueError(f"{name} must be a positive int, instead got {value!r}")
@@ -42,13 +62,16 @@ class NonLocalBlock2d(nn.Module):
     (With batch norm the convolution keeps its default initialisation: zeroing both it and
     ``gamma`` would leave every gradient of ``W`` at zero forever.)
 
-    The softmax modes floor each row of affinities at its maximum minus
-    ``ln(N_j) - 2 ln(eps)`` (``eps`` of the dtype, 37 for float32 and 196 positions) before the
-    softmax. That changes no weight above ``eps^2 / N_j``, so the output is the formula's to the
-    dtype's precision, and it keeps the weights, and the products of the softmax's backward, clear
-    of subnormal floats, which sharp attention otherwise produces and x86 CPUs process several
-    times slower (a 128-RoI training step of a 256-channel block at 14x14 took 5x longer). Floored
-    entries get no gradient.
+    With ``floor_affinities`` (the default) the softmax modes raise each row of affinities to at
+    least ``max + 2 ln(eps) - ln(N_j)`` before the softmax (``eps`` the dtype's machine epsilon;
+    37 below the row's maximum in float32 for 196 positions). A raised entry's weight is at most
+    ``eps^2 / N_j`` before and after, and the other weights move by a relative ``eps^2`` through
+    the normalization, so the output is the formula's to the dtype's precision; raised entries
+    get no gradient. In exchange no weight falls below ``eps^2 / N_j^2`` (4e-19 in float32), so
+    neither the weights nor the products of the softmax's backward (for upstream gradients above
+    about 1e-19) reach the subnormal range, which sharp attention otherwise fills and x86 CPUs
+    process several times slower (``benchmarks/speed.py`` measures it). In float16 that smallest
+    weight is itself subnormal, so there the floor saves nothing (and GPUs do not slow down).
 
     Args:
         in_channels: channels ``C`` of the input.
@@ -61,6 +84,8 @@ class NonLocalBlock2d(nn.Module):
             ``theta`` (``inter_channels``; ``in_channels`` in ``"gaussian"`` mode), as Transformer
             attention and several non-local implementations do. The paper's formula, and the
             default, has no scale; without it, large features make the attention nearly one-hot.
+        floor_affinities: the floor above (default ``True``); ``False`` runs the formula's plain
+            softmax, for comparison.
 
     Shape:
         - input: ``(B, C, H, W)``
@@ -81,6 +106,7 @@ class NonLocalBlock2d(nn.Module):
         sub_sample: bool = False,
         bn_layer: bool = True,
         use_scale: bool = False,
+        floor_affinities: bool = True,
     ) -> None:
         super().__init__()
         _check_positive_int(in_channels, "in_channels")
@@ -93,10 +119,14 @@ class NonLocalBlock2d(nn.Module):
         self.inter_channels = inter_channels
         self.mode = mode
         self.sub_sample = bool(sub_sample)
+        for name, flag in (("use_scale", use_scale), ("floor_affinities", floor_affinities)):
+            if not isinstance(flag, bool):
+                raise TypeError(f"{name} must be a bool, instead got {flag!r}")
         if use_scale and mode == "dot_product":
             raise ValueError("use_scale applies to the softmax modes ('embedded_gaussian', 'gaussian'), "
                              "instead got mode='dot_product'")
-        self.use_scale = bool(use_scale)
+        self.use_scale = use_scale
+        self.floor_affinities = floor_affinities
 
         self.g = nn.Conv2d(in_channels, inter_channels, kernel_size=1)
         if mode == "gaussian":
@@ -118,16 +148,20 @@ class NonLocalBlock2d(nn.Module):
             nn.init.zeros_(conv_w.bias)
             self.W = conv_w
 
-    def forward(self, x: Tensor) -> Tensor:
+    def _check_input(self, x: Tensor) -> None:
         if not isinstance(x, Tensor):
             raise TypeError(f"x must be a torch.Tensor, instead got {type(x).__name__}")
         if x.dim() != 4 or x.shape[1] != self.in_channels:
             raise ValueError(f"x must have shape (B, {self.in_channels}, H, W), instead got {list(x.shape)}")
-        b, _, h, w = x.shape
-        if self.sub_sample and (h < 2 or w < 2):
+        if self.sub_sample and (x.shape[2] < 2 or x.shape[3] < 2):
             raise ValueError(f"sub_sample needs at least 2x2 positions, instead got x of shape {list(x.shape)}")
-        value = self.pool(self.g(x)).flatten(2)  # (B, Ci, Nj)
-        if self.theta is None:  # gaussian: the affinity of the raw features
+
+    def affinity(self, x: Tensor) -> Tensor:
+        """The pairwise affinities ``theta(x_i)^T phi(x_j)`` (``x_i^T x_j`` in ``"gaussian"``
+        mode), scaled if ``use_scale``: ``(B, N_i, N_j)`` with ``N_i = H * W`` and ``N_j`` the
+        positions of the (sub-sampled) keys."""
+        self._check_input(x)
+        if self.theta is None or self.phi is None:  # gaussian: the affinity of the raw features
             query = x.flatten(2)  # (B, C, Ni)
             key = self.pool(x).flatten(2)  # (B, C, Nj)
         else:
@@ -136,30 +170,30 @@ class NonLocalBlock2d(nn.Module):
         affinity = query.transpose(1, 2) @ key  # (B, Ni, Nj)
         if self.use_scale:
             affinity = affinity * (query.shape[1] ** -0.5)
+        return affinity
+
+    def attention(self, x: Tensor) -> Tensor:
+        """The weights ``f(x_i, x_j) / C(x)`` the block applies, ``(B, N_i, N_j)``: a softmax over
+        ``j`` (each row sums to 1; floored if ``floor_affinities``), or the affinity over ``N_j``
+        in ``"dot_product"`` mode. E.g. ``attention(x)[b, i].reshape(H, W)`` (without
+        ``sub_sample``) is where output position ``i`` looks."""
+        affinity = self.affinity(x)
         if self.mode == "dot_product":
-            attention = affinity / key.shape[-1]
-        else:
-            attention = torch.softmax(self._floored(affinity), dim=-1)
+            return affinity / affinity.shape[-1]
+        if self.floor_affinities:
+            affinity = _floor_affinities(affinity)
+        return torch.softmax(affinity, dim=-1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        attention = self.attention(x)  # checks x
+        b, _, h, w = x.shape
+        value = self.pool(self.g(x)).flatten(2)  # (B, Ci, Nj)
         y = (value @ attention.transpose(1, 2)).reshape(b, self.inter_channels, h, w)  # (B, Ci, Ni)
         return self.W(y) + x
-
-    @staticmethod
-    def _floored(affinity: Tensor) -> Tensor:
-        # Each row raised to at least (row max - ln(N_j) + 2 ln(eps)): see the class docstring.
-        # eps = 2 ** -bits, bits the mantissa's (torch.finfo is not scriptable).
-        bits = 23
-        if affinity.dtype == torch.float64:
-            bits = 52
-        elif affinity.dtype == torch.float16:
-            bits = 10
-        elif affinity.dtype == torch.bfloat16:
-            bits = 7
-        margin = math.log(affinity.shape[-1]) + 2.0 * bits * math.log(2.0)
-        floor = affinity.detach().amax(dim=-1, keepdim=True) - margin
-        return torch.maximum(affinity, floor)
 
     def extra_repr(self) -> str:
         return (
             f"in_channels={self.in_channels}, inter_channels={self.inter_channels}, mode={self.mode!r}, "
             f"sub_sample={self.sub_sample}" + (", use_scale=True" if self.use_scale else "")
+            + ("" if self.floor_affinities else ", floor_affinities=False")
         )
