@@ -48,6 +48,9 @@ class TestPoseHead:
         assert not small_head().non_local.use_scale
         with pytest.raises(ValueError, match="non_local_scale=True needs the non-local block"):
             small_head(non_local=False, non_local_scale=True)
+        with pytest.raises(ValueError, match="non_local_scale=True applies to the softmax modes, instead got "
+                                             "non_local_mode='dot_product'"):
+            small_head(non_local_mode="dot_product", non_local_scale=True)
 
     def test_gradient_reaches_non_local_W(self):
         head = small_head().train()

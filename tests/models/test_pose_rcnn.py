@@ -24,6 +24,7 @@ from torchvision.ops.misc import FrozenBatchNorm2d
 
 from torchvision_pose.models import (
     BoxOnlyPosePredictor,
+    PoseHead,
     PoseRCNN,
     PoseRCNNTransform,
     PoseRoIHeads,
@@ -108,6 +109,20 @@ class TestTraining:
         model.eval()
         with torch.no_grad():
             assert_valid_poses(model(images(), intrinsics=camera()))
+
+    def test_non_local_scale_is_never_dropped(self, objects):
+        # The flag configures the default head: with the box-only head or a given head that does
+        # not scale, it would be silently lost (and still recorded in a checkpoint).
+        with pytest.raises(ValueError, match=r"non_local_scale=True configures the default PoseHead's non-local "
+                                             r"block, instead got box_only_pose=True"):
+            tiny_model(objects, box_only_pose=True, non_local_scale=True)
+        unscaled = PoseHead(32, 14, non_local_channels=8, conv_channels=16, representation_size=32)
+        with pytest.raises(ValueError, match=r"instead got a given pose_head \(PoseHead\)"):
+            tiny_model(objects, pose_head=unscaled, pose_representation_size=32, non_local_scale=True)
+        scaled = PoseHead(32, 14, non_local_channels=8, conv_channels=16, representation_size=32,
+                          non_local_scale=True)
+        model = tiny_model(objects, pose_head=scaled, pose_representation_size=32, non_local_scale=True)
+        assert model.roi_heads.pose_head is scaled
 
     def test_direct_parameterization_reaches_the_loss_and_the_decoder(self, objects):
         # The same weights give another loss and other poses when only the parameterization

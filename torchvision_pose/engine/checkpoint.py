@@ -272,7 +272,8 @@ def objects_differences(expected: ObjectSet, actual: ObjectSet, atol: float = 1e
     return diffs
 
 
-# Builder arguments that change training or inference but not the set and shapes of the weights.
+# Builder arguments that change training or inference but neither the set and shapes of the
+# weights nor the function they compute.
 _SETTINGS = frozenset({
     "weights", "weights_backbone", "progress", "trainable_backbone_layers", "min_size", "max_size",
     "image_mean", "image_std", "pose_rois_per_image", "pose_gt_jitter", "pose_jitter_scale", "pose_jitter_shift",
@@ -288,9 +289,10 @@ _ADDED_ARCHITECTURE_DEFAULTS = {"pose_parameterization": "roi", "non_local_scale
 
 
 def is_architecture_argument(name: str) -> bool:
-    """Whether a builder argument shapes the model's weights (``fpn_out_channels``,
-    ``non_local``, ``rotation_repr``, ...) rather than only how it trains or infers (``rpn_*``
-    sampling and NMS settings, ``box_*`` thresholds, ``pose_loss``, image sizes, ...).
+    """Whether a builder argument shapes the model's weights or the function they compute
+    (``fpn_out_channels``, ``non_local``, ``rotation_repr``, ``non_local_scale``, ...) rather than
+    only how it trains or infers (``rpn_*`` sampling and NMS settings, ``box_*`` thresholds,
+    ``pose_loss``, image sizes, ...).
 
     Example:
         >>> is_architecture_argument("non_local"), is_architecture_argument("rpn_batch_size_per_image")

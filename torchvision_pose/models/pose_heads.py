@@ -70,8 +70,9 @@ class PoseHead(nn.Module):
         non_local_channels: ``inter_channels`` of the non-local block.
         non_local_mode: ``"embedded_gaussian"`` | ``"dot_product"`` | ``"gaussian"``.
         non_local_sub_sample: 2x2 max-pool the non-local keys and values.
-        non_local_scale: scale the non-local affinities by ``1 / sqrt(non_local_channels)``
-            (``NonLocalBlock2d(use_scale=True)``; default off, the paper's formula).
+        non_local_scale: scale the non-local affinities by ``1 / sqrt(d)``, ``d`` =
+            ``non_local_channels`` (``in_channels`` in ``"gaussian"`` mode):
+            ``NonLocalBlock2d(use_scale=True)``; default off, the paper's formula.
         conv_channels: channels of the strided convolutions.
         num_convs: number of stride-2 convolutions.
         representation_size: length of the output vector.
@@ -114,6 +115,9 @@ class PoseHead(nn.Module):
             raise ValueError(f"num_convs must be a non-negative int, instead got {num_convs!r}")
         if non_local_scale and not non_local:
             raise ValueError("non_local_scale=True needs the non-local block, instead got non_local=False")
+        if non_local_scale and non_local_mode == "dot_product":
+            raise ValueError("non_local_scale=True applies to the softmax modes, instead got "
+                             "non_local_mode='dot_product'")
         self.in_channels = in_channels
         self.resolution = resolution
         self.out_channels = representation_size
