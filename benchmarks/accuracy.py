@@ -223,8 +223,9 @@ def _stage_configs(suite: str, budget_name: str, seed: int, variant: str, work: 
         options = {k: v for k, v in stage.items() if k != "name"}
         values = {**common, **VARIANTS[variant], **options, "output": str(run_dir / stage["name"]),
                   "init": str(init) if init else None}
-        if "model_kwargs" in VARIANTS[variant]:  # added to the budget's, not instead of them
-            values["model_kwargs"] = {**common.get("model_kwargs", {}), **VARIANTS[variant]["model_kwargs"]}
+        if "model_kwargs" in VARIANTS[variant]:  # added to the budget's, not instead of them; a stage's win
+            values["model_kwargs"] = {**common.get("model_kwargs", {}), **VARIANTS[variant]["model_kwargs"],
+                                      **options.get("model_kwargs", {})}
         if i == 0 and budget.get("shared_detector"):
             # One detector per seed, trained with the full model's pose branch; the variants' pose
             # branches start afresh on its weights (detector_weights.pt, written by run_one).

@@ -378,7 +378,8 @@ class _PoseTimer:
     The branch's share of a call is measured in the same machine state as the rest of that call,
     so the overhead it implies, ``total / (total - pose)``, is free of the round-to-round drift
     that an A/B ratio of two calls carries. It leaves out the pose work outside those two points
-    (checking intrinsics, scaling translations back to the input size), a few ms at most.
+    (checking intrinsics, scaling translations back to the input size), a few ms at most. CPU
+    only: on a GPU its synchronisations would stall the call it times.
     """
 
     def __init__(self, model: nn.Module, device: str) -> None:
@@ -419,9 +420,11 @@ def bench_inference(
     cpu: dict[tuple, list[dict[str, float]]] = defaultdict(list)
     in_call: dict[tuple, list[dict[str, float]]] = defaultdict(list)
     info: dict[tuple, dict[str, Any]] = {}
-    timers = {v: _PoseTimer(models[v], device) for v in POSE_VARIANTS}
+    timers: dict[str, _PoseTimer] = {}
     warmup, repeats = settings["warmup"], settings["repeats"][backbone]
     try:
+        if device == "cpu":  # on a GPU the timer's synchronisations would slow the very call it times
+            timers.update({v: _PoseTimer(models[v], device) for v in POSE_VARIANTS})
         for rnd in range(warmup + repeats):
             loads.append(os.getloadavg())
             for batch, dets in configs:
@@ -438,7 +441,8 @@ def bench_inference(
                 if rnd >= warmup:
                     wall[(batch, dets)].append(w_round)
                     cpu[(batch, dets)].append(c_round)
-                    in_call[(batch, dets)].append({v: (pose_round[v], w_round[v]) for v in POSE_VARIANTS})
+                    if timers:
+                        in_call[(batch, dets)].append({v: (pose_round[v], w_round[v]) for v in POSE_VARIANTS})
                 if (batch, dets) not in info:
                     ref = outs["fasterrcnn"]
                     counts = [int(o["boxes"].shape[0]) for o in ref]
@@ -468,7 +472,8 @@ def bench_inference(
                 "wall_ms_per_image": {v: 1e3 * statistics.median(r[v] for r in wall[key]) / batch for v in VARIANTS},
                 "ratio": {v: _ratios(wall[key], v) for v in POSE_VARIANTS},
                 "ratio_cpu": {v: _ratios(cpu[key], v) for v in POSE_VARIANTS},
-                "in_call": {v: _in_call_summary([r[v] for r in in_call[key]], batch) for v in POSE_VARIANTS},
+                "in_call": ({v: _in_call_summary([r[v] for r in in_call[key]], batch) for v in POSE_VARIANTS}
+                            if in_call[key] else {}),
             }
         )
     for m in models.values():
@@ -775,20 +780,17 @@ def bench_pose_heads(settings: dict[str, Any], loads: list) -> dict[str, Any]:
 
 def _attention_stats(block: nn.Module, x: Tensor) -> dict[str, float] | None:
     """Affinity range and the share of subnormal ("denormal") and of near-subnormal (< 1e-30)
-    float32 weights of the non-local block's softmax attention on ``x`` (embedded-Gaussian mode),
-    recomputed from its layers, with the plain softmax of the formula and with the block's floor."""
-    if getattr(block, "theta", None) is None or getattr(block, "mode", "") != "embedded_gaussian":
+    float32 weights of a non-local block's softmax attention on ``x``, with the formula's plain
+    softmax and with the block's floor."""
+    if getattr(block, "mode", "dot_product") == "dot_product" or not hasattr(block, "affinity"):
         return None
     with torch.inference_mode():
-        query = block.theta(x).flatten(2)
-        key = block.pool(block.phi(x)).flatten(2)
-        affinity = query.transpose(1, 2) @ key
-        if getattr(block, "use_scale", False):
-            affinity = affinity * query.shape[1] ** -0.5
+        affinity = block.affinity(x)
         tiny = torch.finfo(affinity.dtype).tiny
         out: dict[str, float] = {"affinity_min": affinity.min().item(), "affinity_max": affinity.max().item()}
-        for name, a in (("plain", torch.softmax(affinity, dim=-1)),
-                        ("floored", torch.softmax(block._floored(affinity), dim=-1))):
+        floored = copy.copy(block)  # a shallow copy: the same layers, its own flag
+        floored.floor_affinities = True
+        for name, a in (("plain", torch.softmax(affinity, dim=-1)), ("floored", floored.attention(x))):
             nonzero = a != 0
             out[f"{name}_subnormal_share"] = (nonzero & (a < tiny)).float().mean().item()
             out[f"{name}_below_1e-30_share"] = (nonzero & (a < 1e-30)).float().mean().item()
@@ -799,7 +801,7 @@ def _unfloored(head: nn.Module) -> nn.Module:
     """A copy of a pose head whose non-local block runs the formula's plain softmax (no floor)."""
     plain = copy.deepcopy(head)
     if getattr(plain, "has_non_local", False):
-        plain.non_local._floored = lambda affinity: affinity  # the instance attribute hides the static method
+        plain.non_local.floor_affinities = False
     return plain
 
 

@@ -115,7 +115,7 @@ def test_target_checks_say_met_or_missed_by_how_much():
     assert "11.0 deg vs roi's 14.0" in scaled
 
 
-def test_a_variant_adds_its_model_kwargs_to_the_budget_s(tmp_path):
+def test_a_variant_adds_its_model_kwargs_to_the_budgets(tmp_path):
     acc = _load_module()
     configs = acc._stage_configs("tabletop", "smoke", 0, "roi_nl_scaled", tmp_path, "cpu")
     budget = acc.BUDGETS["smoke"]["base"]["model_kwargs"]
