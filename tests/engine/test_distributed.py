@@ -58,8 +58,13 @@ def test_ddp_on_two_gloo_processes_equals_one_process_on_the_global_batch(tmp_pa
     out = tmp_path / "ddp.json"
     script = tmp_path / "ddp_toy.py"
     script.write_text(SCRIPT.format(here=str(Path(__file__).resolve().parent), out=str(out)))
-    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-                           str(script)], capture_output=True, text=True, env=tiny.subprocess_env(), timeout=300)
+    for attempt in range(2):
+        proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node",
+                               "2", str(script)], capture_output=True, text=True, env=tiny.subprocess_env(), timeout=300)
+        # Gloo's teardown can still race after the final barrier (a rank aborts with this message,
+        # seen once in ~20 full-suite runs on the 2-core CI machine): one more try, never more.
+        if proc.returncode == 0 or "terminate called without an active exception" not in proc.stderr:
+            break
     assert proc.returncode == 0, proc.stderr[-3000:]
     ddp = json.loads(out.read_text())
     assert ddp["ranks"] == [0, 1] and ddp["backend"] == "gloo"
