@@ -62,7 +62,7 @@ def test_ddp_on_two_gloo_processes_equals_one_process_on_the_global_batch(tmp_pa
         proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node",
                                "2", str(script)], capture_output=True, text=True, env=tiny.subprocess_env(), timeout=300)
         # Gloo's teardown can still race after the final barrier (a rank aborts with this message,
-        # seen once in ~20 full-suite runs on the 2-core CI machine): one more try, never more.
+        # seen once so far, in a full-suite run on the 2-core machine): one more try, never more.
         if proc.returncode == 0 or "terminate called without an active exception" not in proc.stderr:
             break
     assert proc.returncode == 0, proc.stderr[-3000:]
