@@ -87,6 +87,7 @@ from torchvision_pose.models import (  # noqa: E402
 )
 from torchvision_pose.objects import ObjectSet  # noqa: E402
 from torchvision_pose.ops import PoseCoder  # noqa: E402
+from torchvision_pose.ops.non_local import _floor_affinities  # noqa: E402
 
 BACKBONES = ("resnet50", "mobilenet", "resnet18")
 VARIANTS = ("fasterrcnn", "posercnn", "posercnn_no_nl")
@@ -379,27 +380,24 @@ class _PoseTimer:
     so the overhead it implies, ``total / (total - pose)``, is free of the round-to-round drift
     that an A/B ratio of two calls carries. It leaves out the pose work outside those two points
     (checking intrinsics, scaling translations back to the input size), a few ms at most. CPU
-    only: on a GPU its synchronisations would stall the call it times.
+    only: on a GPU it would have to synchronise, which would stall the call it times.
     """
 
-    def __init__(self, model: nn.Module, device: str) -> None:
+    def __init__(self, model: nn.Module) -> None:
         self.samples: list[float] = []
         self._heads = model.roi_heads
-        self._device = device
         self._start = 0.0
         self._handle = self._heads.pose_roi_pool.register_forward_pre_hook(self._enter)
         original = self._heads._pose_inference
 
         def timed_inference(*args: Any, **kwargs: Any) -> Any:
             out = original(*args, **kwargs)
-            _sync(self._device)
             self.samples.append(time.perf_counter() - self._start)
             return out
 
         self._heads._pose_inference = timed_inference  # the instance attribute hides the method
 
     def _enter(self, _module: nn.Module, _args: Any) -> None:
-        _sync(self._device)
         self._start = time.perf_counter()
 
     def close(self) -> None:
@@ -423,8 +421,8 @@ def bench_inference(
     timers: dict[str, _PoseTimer] = {}
     warmup, repeats = settings["warmup"], settings["repeats"][backbone]
     try:
-        if device == "cpu":  # on a GPU the timer's synchronisations would slow the very call it times
-            timers.update({v: _PoseTimer(models[v], device) for v in POSE_VARIANTS})
+        if device == "cpu":  # see _PoseTimer
+            timers.update({v: _PoseTimer(models[v]) for v in POSE_VARIANTS})
         for rnd in range(warmup + repeats):
             loads.append(os.getloadavg())
             for batch, dets in configs:
@@ -788,9 +786,8 @@ def _attention_stats(block: nn.Module, x: Tensor) -> dict[str, float] | None:
         affinity = block.affinity(x)
         tiny = torch.finfo(affinity.dtype).tiny
         out: dict[str, float] = {"affinity_min": affinity.min().item(), "affinity_max": affinity.max().item()}
-        floored = copy.copy(block)  # a shallow copy: the same layers, its own flag
-        floored.floor_affinities = True
-        for name, a in (("plain", torch.softmax(affinity, dim=-1)), ("floored", floored.attention(x))):
+        for name, a in (("plain", torch.softmax(affinity, dim=-1)),
+                        ("floored", torch.softmax(_floor_affinities(affinity), dim=-1))):
             nonzero = a != 0
             out[f"{name}_subnormal_share"] = (nonzero & (a < tiny)).float().mean().item()
             out[f"{name}_below_1e-30_share"] = (nonzero & (a < 1e-30)).float().mean().item()
@@ -1291,8 +1288,13 @@ def result_rows(result: dict[str, Any]) -> list[list[str]]:
     return rows
 
 
+def _in_call(r: dict[str, Any]) -> dict[str, Any] | None:
+    """An inference row's in-call estimate for ``posercnn`` (``None`` where not measured)."""
+    return (r.get("in_call") or {}).get("posercnn")
+
+
 def _in_call_cell(r: dict[str, Any]) -> str:
-    d = (r.get("in_call") or {}).get("posercnn")
+    d = _in_call(r)
     return f"{d['overhead']:.3f} ({d['pose_ms_per_image']:.0f} ms)" if d else "-"
 
 
@@ -1321,7 +1323,7 @@ def _per_detection_ms(result: dict[str, Any], backbone: str) -> tuple[float, flo
     if not rows:
         return None
     hi = max(rows, key=lambda r: r["detections_per_image"][0])
-    in_call = (hi.get("in_call") or {}).get("posercnn")
+    in_call = _in_call(hi)
     if in_call:  # the branch's own time: free of the round-to-round drift of a difference of calls
         extra = in_call["pose_ms_per_image"]
     else:
@@ -1354,7 +1356,7 @@ def verdicts(result: dict[str, Any]) -> list[str]:
         head = (f"Inference, {r['backbone']}, batch {r['batch']}, {r['detections_per_image'][0]} detections/image: "
                 + _both(r, t_inf))
         line = _ratio_verdict(head, ratio, t_inf, r["ratio"]["posercnn"].get("per_round", ()))
-        in_call = (r.get("in_call") or {}).get("posercnn")
+        in_call = _in_call(r)
         if in_call:
             ok = in_call["overhead"] <= t_inf
             line += (f" In-call estimate (the pose branch's share of each posercnn call, {in_call['pose_ms_per_image']:.0f} "
@@ -1584,8 +1586,8 @@ def _denormal_lines(den: dict[str, Any]) -> list[str]:
         "| --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: |",
     ]
     for backbone, d in den.items():
-        if "cpu_ms" not in d:  # results written before the floor existed: inference, default vs flush-to-zero
-            ms = d["head_cpu_ms"]
+        if "cpu_ms" not in d:  # results written before the floor's columns: inference, default vs flush-to-zero
+            ms = d["head_cpu_ms"].get("inference", d["head_cpu_ms"])
             lines.append(f"| {backbone} | inference | {d['rois']} | - | - | - | {ms['default']:.0f} "
                          f"({ms['flush_denormal']:.0f}) | - | - |")
             continue
@@ -1604,9 +1606,9 @@ def _denormal_lines(den: dict[str, Any]) -> list[str]:
         "Without a `1 / sqrt(d)` scale (the paper's block has none) the embedded-Gaussian affinities of large "
         "features span hundreds or thousands, so a plain softmax leaves many weights between 1e-45 and 1e-30, "
         "and its backward multiplies them by gradients into the subnormal range, where x86 CPUs take a "
-        "microcode assist per operand. The block floors each affinity row at its maximum minus "
-        "`ln(N) - 2 ln(eps)` before the softmax: no weight above `eps^2 / N` changes, and the last column is "
-        "what that saves. With untrained weights the scale of the FPN features is arbitrary (the affinity "
+        "microcode assist per operand. The block raises each affinity row to at least "
+        "`max + 2 ln(eps) - ln(N)` before the softmax (a raised weight is at most `eps^2 / N` before and "
+        "after), and the last column is what that saves. With untrained weights the scale of the FPN features is arbitrary (the affinity "
         "ranges above differ by backbone by orders of magnitude), so how sharp a trained model's attention "
         "gets is not measured here.",
     ]

@@ -125,12 +125,11 @@ def _build_pose_branch(
 ) -> dict[str, Any]:
     """The pose-branch keyword arguments of :class:`PoseRoIHeads`, with the default modules."""
     coder = PoseCoder(rotation_repr, pose_parameterization)
-    if non_local_scale and (box_only_pose or pose_head is not None):
+    head_scales = isinstance(pose_head, PoseHead) and pose_head.has_non_local and pose_head.non_local.use_scale
+    if non_local_scale and (box_only_pose or (pose_head is not None and not head_scales)):
         given = "box_only_pose=True" if box_only_pose else f"a given pose_head ({type(pose_head).__name__})"
-        if box_only_pose or not (isinstance(pose_head, PoseHead) and pose_head.has_non_local
-                                 and pose_head.non_local.use_scale):
-            raise ValueError(f"non_local_scale=True configures the default PoseHead's non-local block, instead got "
-                             f"{given}; build the head with PoseHead(..., non_local_scale=True) instead")
+        raise ValueError(f"non_local_scale=True configures the default PoseHead's non-local block, instead got "
+                         f"{given}; build the head with PoseHead(..., non_local_scale=True) instead")
     if box_only_pose:
         if pose_head is not None or (
             pose_predictor is not None and not isinstance(pose_predictor, BoxOnlyPosePredictor)
