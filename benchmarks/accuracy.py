@@ -102,12 +102,13 @@ _GPU_MODEL = {
     "rpn_batch_size_per_image": 256, "box_batch_size_per_image": 256, "box_detections_per_img": 50,
 }
 
-def _cpu_long(note: str, *, pose_iterations: int, eval_every: int, **extra: Any) -> dict[str, Any]:
+def _cpu_long(note: str, *, pose_iterations: int, eval_every: int, detector_iterations: int = 600,
+              **extra: Any) -> dict[str, Any]:
     """A ``shared_detector`` budget on the demo's model: 1,200 images, 600 detector iterations, a
     pose stage on cached features."""
     return {
         **_recipe_budget(DEMO_RECIPE, note), "train_images": 1200, "shared_detector": True, **extra,
-        "stages": [{"name": "detector", "trainable": "all", "iterations": 600, "pose_rois_per_image": 32,
+        "stages": [{"name": "detector", "trainable": "all", "iterations": detector_iterations, "pose_rois_per_image": 32,
                     "pose_gt_jitter": 4},
                    {"name": "pose", "trainable": "pose", "feature_cache": 1, "iterations": pose_iterations,
                     "optimizer": "adamw", "lr": 1e-3, "warmup_iters": 20, "pose_gt_jitter": 32,
@@ -126,6 +127,13 @@ BUDGETS: dict[str, dict[str, Any]] = {
                    {"name": "pose", "trainable": "pose", "feature_cache": 2, "iterations": 4, "pose_gt_jitter": 8,
                     "pose_rois_per_image": 32, "val_split": "test", "eval_every": 2}],
     },
+    "smoke-long-continued": {
+        **_recipe_budget(QUICK_RECIPE, "smoke test of detector_continues only: numbers mean nothing"),
+        "shared_detector": True, "detector_continues": "smoke-long",
+        "stages": [{"name": "detector", "trainable": "all", "iterations": 2, "pose_rois_per_image": 16},
+                   {"name": "pose", "trainable": "pose", "feature_cache": 2, "iterations": 2, "pose_gt_jitter": 8,
+                    "pose_rois_per_image": 32}],
+    },
     "cpu": _recipe_budget(DEMO_RECIPE, "the tvpose demo's recipe: about 15 minutes per run on 2 CPU cores"),
     "cpu-long": _cpu_long("on 2 CPU cores about 45 minutes for a seed's first variant and 15 for each further one: "
                           "one detector per seed (2.4x the demo's), shared by the variants, and 2.25x the demo's "
@@ -134,6 +142,12 @@ BUDGETS: dict[str, dict[str, Any]] = {
     # how far more pose iterations alone go.
     "cpu-long-pose3x": _cpu_long("cpu-long's data and shared detector, its pose stage 3x longer (2,700 iterations)",
                                  pose_iterations=2700, eval_every=450, data_and_detector_from="cpu-long"),
+    # cpu-long's data; its detector (found trained) trained 1,200 iterations more (a restarted
+    # cosine schedule, 1,800 in all), then pose3x's pose stage: whether better features are what
+    # the pose head lacks (it fits its training images no better than the test images).
+    "cpu-long-det3x": _cpu_long("cpu-long's data, its shared detector continued for 1,200 more iterations (1,800 in all), "
+                                "pose3x's pose stage", pose_iterations=2700, eval_every=450, detector_iterations=1200,
+                                detector_continues="cpu-long"),
     "gpu": {
         "train_images": 4000, "test_images": 200, "image_size": [320, 240],
         "base": {"model": "posercnn_resnet18_fpn", "min_size": 240, "max_size": 320, "model_kwargs": _GPU_MODEL,
@@ -206,7 +220,13 @@ def _stage_configs(suite: str, budget_name: str, seed: int, variant: str, work: 
     source = budget.get("data_and_detector_from", budget_name)
     if source != budget_name and BUDGETS[source]["stages"][0] != budget["stages"][0]:
         raise ValueError(f"budget {budget_name!r} reuses {source!r}'s detector, so its first stage must be the same")
-    data = _data_root(work, suite, source, seed)
+    continues = budget.get("detector_continues")
+    if continues is not None:
+        same = ("train_images", "test_images", "image_size")
+        if any(BUDGETS[continues][k] != budget[k] for k in same):
+            raise ValueError(f"budget {budget_name!r} continues {continues!r}'s detector on its data, so their "
+                             f"{', '.join(same)} must be the same")
+    data = _data_root(work, suite, continues or source, seed)
     common: dict[str, Any] = {"split": "train", "val_split": None, "seed": seed, "device": device, "progress": False,
                               "workers": 0, **budget["base"]}
     if SUITES[suite]["objects"] == "ycbv":
@@ -231,6 +251,8 @@ def _stage_configs(suite: str, budget_name: str, seed: int, variant: str, work: 
             # branches start afresh on its weights (detector_weights.pt, written by run_one).
             values = {**common, **VARIANTS[FULL_MODEL], **options,
                       "output": str(_shared_detector_dir(work, suite, source, seed))}
+            if continues is not None:
+                values["init"] = str(_prior_detector(work, suite, budget_name, seed))
         cfg = TrainConfig.from_dict(values)
         configs.append(cfg)
         init = Path(cfg.output) / (DETECTOR_WEIGHTS if i == 0 and budget.get("shared_detector") else "checkpoint.pt")
@@ -239,6 +261,17 @@ def _stage_configs(suite: str, budget_name: str, seed: int, variant: str, work: 
 
 def _shared_detector_dir(work: Path, suite: str, budget: str, seed: int) -> Path:
     return work / suite / budget / f"seed{seed}" / "shared_detector"
+
+
+def _prior_detector(work: Path, suite: str, budget: str, seed: int) -> Path:
+    """The detector weights a ``detector_continues`` budget starts from (the other budget's, trained first)."""
+    continues = BUDGETS[budget]["detector_continues"]
+    path = _shared_detector_dir(work, suite, continues, seed) / DETECTOR_WEIGHTS
+    if not path.exists():
+        raise FileNotFoundError(f"budget {budget!r} continues the detector of budget {continues!r}, which has not been "
+                                f"trained for suite {suite!r}, seed {seed} (no {path}): run --budget {continues} "
+                                f"--seeds {seed} first")
+    return path
 
 
 def _write_detector_weights(checkpoint: Path) -> Path:
@@ -371,6 +404,14 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
                        "mean_step_time_s": step_time, "final_losses": res.losses,
                        "shared": i == 0 and bool(BUDGETS[budget].get("shared_detector")),
                        "curve": _val_curve(Path(cfg.output))})
+    continues = BUDGETS[budget].get("detector_continues")
+    if continues is not None:  # the continued detector's own iterations count too
+        prior = _stage_configs(suite, continues, seed, variant, work, device)[0]
+        res = train(prior.replace(resume="last"))
+        stages.insert(0, {"name": f"shared_detector of {continues}", "trainable": prior.trainable,
+                          "iterations": res.step, "mean_step_time_s": _finite(res.mean_step_time_s)
+                          or _legacy_step_time(Path(prior.output)), "final_losses": res.losses, "shared": True,
+                          "curve": []})
     train_seconds = sum((s["mean_step_time_s"] or 0.0) * s["iterations"] for s in stages)
     dev = resolve_device(device)
     model, objects, _ = load_trained_model(configs[-1].output + "/checkpoint.pt", device=dev)
@@ -564,6 +605,10 @@ def _markdown(doc: dict[str, Any]) -> str:
                   "frozen detector's cached features and jittered ground-truth boxes (docs/training.md). "
                   "A variant's training time includes the shared stage's; building the feature cache "
                   "(about a minute) is not counted."]
+    if budget.get("detector_continues"):
+        lines += ["", f"The `{budget['stages'][0]['name']}` stage starts from budget `{budget['detector_continues']}`'s "
+                  "trained detector (same data and seed) and its schedule restarts (warm-up, then cosine); the "
+                  "training time includes that detector's iterations."]
     lines += ["", "Variant overrides: " + "; ".join(f"`{k}`: `{json.dumps(v)}`" for k, v in doc["variants"].items()),
               "", "## Runs", "", "| seed | variant | ADD AUC | ADD-S AUC | median rot. (deg) | train (min) |",
               "| ---: | --- | ---: | ---: | ---: | ---: |"]

@@ -155,3 +155,33 @@ def test_shared_detector_budget_trains_one_detector_and_pose_branches_on_cached_
         assert shared["name"] == "shared_detector" and shared["shared"] and shared["mean_step_time_s"] > 0
         assert [p["step"] for p in pose["curve"]] == [2, 4]
     assert "runs once per seed" in (tmp_path / "out" / "accuracy_smoke.md").read_text()
+
+    # A detector_continues budget starts its shared detector from smoke-long's, on smoke-long's
+    # data, and counts that detector's iterations in the training time.
+    cmd = [sys.executable, str(SCRIPT), "--budget", "smoke-long-continued", "--variants", "roi", "--seeds", "0",
+           "--work", str(tmp_path / "work"), "--output", str(tmp_path / "out")]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    cont_dir = tmp_path / "work" / "tabletop" / "smoke-long-continued"
+    assert not (cont_dir / "data_seed0").exists()
+    ck = load_checkpoint(cont_dir / "seed0" / "shared_detector" / "checkpoint.pt")
+    assert ck["config"]["init"] == str(seed_dir / "shared_detector" / "detector_weights.pt")
+    assert ck["config"]["data"] == str(tmp_path / "work" / "tabletop" / "smoke-long" / "data_seed0")
+    run = json.loads((tmp_path / "out" / "accuracy_smoke.json").read_text())["runs"][0]
+    prior, shared, pose = run["stages"]
+    assert prior["name"] == "shared_detector of smoke-long" and prior["iterations"] == 6
+    assert shared["iterations"] == 2 and pose["iterations"] == 2
+    minutes = sum(s["mean_step_time_s"] * s["iterations"] for s in run["stages"]) / 60
+    assert run["metrics"]["train_minutes"] == pytest.approx(minutes)
+    assert "starts from budget `smoke-long`'s trained detector" in (tmp_path / "out" / "accuracy_smoke.md").read_text()
+
+
+def test_a_continuing_budget_needs_the_continued_detector_and_the_same_data(tmp_path, monkeypatch):
+    acc = _load_module()
+    with pytest.raises(FileNotFoundError, match=r"budget 'smoke-long-continued' continues the detector of budget "
+                                                r"'smoke-long'.*seed 3.*--budget smoke-long --seeds 3"):
+        acc._stage_configs("tabletop", "smoke-long-continued", 3, "roi", tmp_path, "cpu")
+    monkeypatch.setitem(acc.BUDGETS, "smoke-long-continued",
+                        {**acc.BUDGETS["smoke-long-continued"], "train_images": 9})
+    with pytest.raises(ValueError, match="train_images, test_images, image_size must be the same"):
+        acc._stage_configs("tabletop", "smoke-long-continued", 0, "roi", tmp_path, "cpu")
