@@ -26,7 +26,9 @@ then the pose head alone on many jittered ground-truth RoIs (``docs/training.md`
 in ``WORK/<suite>/<budget>/seed<S>/<variant>``; a run's stages resume from their checkpoints and a
 finished run keeps its ``result.json``, so the script can be stopped and started again (in the
 background, across sessions) and only continues. After every run the results files are rewritten
-from all finished runs, marked partial until the plan is complete.
+from all finished runs, marked partial until the plan is complete. Besides the test metrics each
+learned run reports its median rotation error on ground-truth boxes of training images (as many as
+the test split has), to tell under- from overfitting; a finished run without it gets it on resume.
 
 Usage::
 
@@ -166,9 +168,12 @@ METRICS = (
     ("auc_add", "ADD AUC", 1), ("auc_adds", "ADD-S AUC", 1), ("add_or_adds_0.1d", "ADD(-S) 0.1d", 1),
     ("5cm5deg", "5cm5deg", 1), ("median_rotation_error_deg", "median rot. (deg)", 1),
     ("median_translation_error_m", "median trans. (cm)", 1), ("gt_median_rotation_error_deg", "GT-box rot. (deg)", 1),
+    ("train_gt_median_rotation_error_deg", "GT-box rot., train images (deg)", 1),
     ("det_precision", "det. precision", 1), ("det_recall", "det. recall", 1), ("train_minutes", "train (min)", 1),
 )
 CURVE_THRESHOLDS = np.linspace(0.0, 0.1, 101)
+#: The learned variants' fit diagnostic (``_train_fit``), added to older results on resume.
+TRAIN_FIT = "train_gt_median_rotation_error_deg"
 
 
 # ----------------------------------------------------------------------------------------- plan
@@ -386,9 +391,15 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
 
     run_dir = _run_dir(work, suite, budget, seed, variant)
     result_path = run_dir / "result.json"
-    if result_path.exists():
-        return json.loads(result_path.read_text())
     configs = _stage_configs(suite, budget, seed, variant, work, device)
+    if result_path.exists():
+        result = json.loads(result_path.read_text())
+        if TRAIN_FIT not in result["metrics"]:  # a run from before the diagnostic: add it
+            model, objects, _ = load_trained_model(configs[-1].output + "/checkpoint.pt", device=resolve_device(device))
+            data = build_datasets(configs[-1].replace(val_split="test", augment=False), objects=objects)
+            result["metrics"][TRAIN_FIT] = _train_fit(model, data, resolve_device(device))
+            _write_json(result_path, result)
+        return result
     t0 = time.perf_counter()
     stages = []
     for i, cfg in enumerate(configs):
@@ -420,6 +431,7 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
     learned = _evaluate(model, data.val, objects, dev)
     learned["train_minutes"] = train_seconds / 60.0
     learned["gt_median_rotation_error_deg"] = pose_errors_on_gt_boxes(model, data.val, dev)["median_rotation_error_deg"]
+    learned[TRAIN_FIT] = _train_fit(model, data, dev)
     rot, trans = fit_constant_pose_codes(data.train, objects, model.pose_coder)
     floors = {}
     for name, baseline in (("box_only", constant_code_copy(model, rot, trans)), ("box_only_zero", box_only_copy(model))):
@@ -430,10 +442,25 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
               "overrides": VARIANTS[variant], "stages": stages, "wall_seconds_this_invocation": time.perf_counter() - t0,
               "metrics": learned, **floors,
               "constant_codes": {"rot": rot.tolist(), "trans": trans.tolist()}}
-    tmp = result_path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=1) + "\n")
-    os.replace(tmp, result_path)
+    _write_json(result_path, result)
     return result
+
+
+def _write_json(path: Path, doc: dict[str, Any]) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(doc, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def _train_fit(model: torch.nn.Module, data: Any, device: torch.device) -> float:
+    """Median rotation error (degrees) on the ground-truth boxes of as many training images as the
+    test split has: next to the test images' it tells under- from overfitting."""
+    from torch.utils.data import Subset
+
+    from torchvision_pose.engine.baselines import pose_errors_on_gt_boxes
+
+    subset = Subset(data.train, range(min(len(data.val), len(data.train))))
+    return pose_errors_on_gt_boxes(model, subset, device)["median_rotation_error_deg"]
 
 
 # ----------------------------------------------------------------------------------------- report
@@ -706,6 +733,7 @@ def main(argv: list[str] | None = None) -> int:
                   flush=True)
             break
         if done:
+            run_one(args.suite, args.budget, seed, variant, args.work, args.device)  # adds a missing diagnostic
             continue
         print(f"accuracy: {args.suite}/{args.budget} seed {seed} {variant}", flush=True)
         run_one(args.suite, args.budget, seed, variant, args.work, args.device)

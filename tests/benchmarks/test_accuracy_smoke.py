@@ -55,6 +55,8 @@ def test_smoke_run_writes_every_number(smoke):
             assert 0 <= m["auc_adds"] <= 100 and len(m["curves"]["adds"]) == 101
         assert [s["name"] for s in run["stages"]] == ["detector", "pose"]
         assert run["metrics"]["train_minutes"] > 0
+        fit = run["metrics"]["train_gt_median_rotation_error_deg"]
+        assert isinstance(fit, float) and 0 <= fit <= 180
     # the direct run trained direct codes: its fitted constant codes are another parameterization's
     by_variant = {r["variant"]: r for r in doc["runs"]}
     direct, full = by_variant["direct"], by_variant["roi_nl"]
@@ -74,6 +76,14 @@ def test_second_invocation_resumes(smoke):
     assert "seed 0 roi_nl" not in proc.stdout and "seed 0 direct" not in proc.stdout  # nothing retrained
     again = json.loads((tmp / "out" / "accuracy_smoke.json").read_text())
     assert again["runs"] == doc["runs"]
+    # A result from before the train-images diagnostic gets it on resume, without retraining.
+    result = tmp / "work" / "tabletop" / "smoke" / "seed0" / "direct" / "result.json"
+    old = json.loads(result.read_text())
+    fit = old["metrics"].pop("train_gt_median_rotation_error_deg")
+    result.write_text(json.dumps(old))
+    proc = _run(tmp)
+    assert proc.returncode == 0 and "seed 0 direct" not in proc.stdout, proc.stderr[-3000:]
+    assert json.loads(result.read_text())["metrics"]["train_gt_median_rotation_error_deg"] == pytest.approx(fit)
 
 
 def test_plan_runs_the_comparison_with_every_seed_and_extras_once():
