@@ -161,6 +161,20 @@ BUDGETS: dict[str, dict[str, Any]] = {
                     "warmup_iters": 100, "pose_gt_jitter": 32, "pose_rois_per_image": 256}],
         "note": "one GPU, a few hours per run (not yet run)",
     },
+    # What fits one short GPU lease (benchmarks/gpu_check.sh): the gpu budget's model and batch,
+    # a tenth of its iterations and a quarter of its data (rendered on one CPU process first).
+    # A first look at the full suite, not its result.
+    "gpu-short": {
+        "train_images": 1000, "test_images": 100, "image_size": [320, 240],
+        "base": {"model": "posercnn_resnet18_fpn", "min_size": 240, "max_size": 320, "model_kwargs": _GPU_MODEL,
+                 "batch_size": 8, "lr": 0.02, "warmup_iters": 100, "lr_schedule": "cosine", "clip_grad_norm": 10.0,
+                 "checkpoint_every": 250, "log_every": 50, "workers": 4},
+        "stages": [{"name": "detector", "trainable": "all", "iterations": 600, "pose_rois_per_image": 64,
+                    "pose_gt_jitter": 4},
+                   {"name": "pose", "trainable": "pose", "iterations": 600, "optimizer": "adamw", "lr": 1e-3,
+                    "warmup_iters": 50, "pose_gt_jitter": 32, "pose_rois_per_image": 256}],
+        "note": "one GPU, a few minutes per run: sized for a 15-minute device lease (not yet run)",
+    },
 }
 
 #: Headline metrics, in table order: (key, label, digits).
