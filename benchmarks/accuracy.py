@@ -110,8 +110,8 @@ def _cpu_long(note: str, *, pose_iterations: int, eval_every: int, detector_iter
     pose stage on cached features."""
     return {
         **_recipe_budget(DEMO_RECIPE, note), "train_images": 1200, "shared_detector": True, **extra,
-        "stages": [{"name": "detector", "trainable": "all", "iterations": detector_iterations, "pose_rois_per_image": 32,
-                    "pose_gt_jitter": 4},
+        "stages": [{"name": "detector", "trainable": "all", "iterations": detector_iterations,
+                    "pose_rois_per_image": 32, "pose_gt_jitter": 4},
                    {"name": "pose", "trainable": "pose", "feature_cache": 1, "iterations": pose_iterations,
                     "optimizer": "adamw", "lr": 1e-3, "warmup_iters": 20, "pose_gt_jitter": 32,
                     "pose_rois_per_image": 128, "val_split": "test", "eval_every": eval_every}],
@@ -147,8 +147,8 @@ BUDGETS: dict[str, dict[str, Any]] = {
     # cpu-long's data; its detector (found trained) trained 1,200 iterations more (a restarted
     # cosine schedule, 1,800 in all), then pose3x's pose stage: whether better features are what
     # the pose head lacks (it fits its training images no better than the test images).
-    "cpu-long-det3x": _cpu_long("cpu-long's data, its shared detector continued for 1,200 more iterations (1,800 in all), "
-                                "pose3x's pose stage", pose_iterations=2700, eval_every=450, detector_iterations=1200,
+    "cpu-long-det3x": _cpu_long("cpu-long's data, its shared detector continued for 1,200 more iterations "
+                                "(1,800 in all), pose3x's pose stage", pose_iterations=2700, eval_every=450, detector_iterations=1200,
                                 detector_continues="cpu-long"),
     "gpu": {
         "train_images": 4000, "test_images": 200, "image_size": [320, 240],
@@ -409,9 +409,10 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
     if result_path.exists():
         result = json.loads(result_path.read_text())
         if TRAIN_FIT not in result["metrics"]:  # a run from before the diagnostic: add it
-            model, objects, _ = load_trained_model(configs[-1].output + "/checkpoint.pt", device=resolve_device(device))
+            dev = resolve_device(device)
+            model, objects, _ = load_trained_model(configs[-1].output + "/checkpoint.pt", device=dev)
             data = build_datasets(configs[-1].replace(val_split="test", augment=False), objects=objects)
-            result["metrics"][TRAIN_FIT] = _train_fit(model, data, resolve_device(device))
+            result["metrics"][TRAIN_FIT] = _train_fit(model, data, dev)
             _write_json(result_path, result)
         return result
     t0 = time.perf_counter()
@@ -647,8 +648,8 @@ def _markdown(doc: dict[str, Any]) -> str:
                   "A variant's training time includes the shared stage's; building the feature cache "
                   "(about a minute) is not counted."]
     if budget.get("detector_continues"):
-        lines += ["", f"The `{budget['stages'][0]['name']}` stage starts from budget `{budget['detector_continues']}`'s "
-                  "trained detector (same data and seed) and its schedule restarts (warm-up, then cosine); the "
+        lines += ["", f"The `{budget['stages'][0]['name']}` stage starts from budget "
+                  f"`{budget['detector_continues']}`'s trained detector (same data and seed) and its schedule restarts (warm-up, then cosine); the "
                   "training time includes that detector's iterations."]
     lines += ["", "Variant overrides: " + "; ".join(f"`{k}`: `{json.dumps(v)}`" for k, v in doc["variants"].items()),
               "", "## Runs", "", "| seed | variant | ADD AUC | ADD-S AUC | median rot. (deg) | train (min) |",

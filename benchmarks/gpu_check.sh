@@ -16,7 +16,8 @@ mkdir -p "$OUT"
 LOG="$OUT/gpu_check.log"
 : >"$LOG"
 if ! "$PY" -c "import kornia, trimesh, embreex" 2>/dev/null; then  # the GPU image: install what it lacks
-    [ -d .whl ] || { echo "gpu_check: kornia/trimesh/embreex missing and no .whl/ (make gpu-wheels, then carry .whl)"; exit 1; }
+    [ -d .whl ] || { echo "gpu_check: kornia/trimesh/embreex missing and no .whl/ (make gpu-wheels, carry .whl)"
+                     exit 1; }
     "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl/*.whl \
         >>"$LOG" 2>&1 || { echo "gpu_check: installing .whl/ failed (see $LOG)"; exit 1; }
     export PYTHONPATH="/tmp/site${PYTHONPATH:+:$PYTHONPATH}"
