@@ -104,6 +104,23 @@ _GPU_MODEL = {
     "rpn_batch_size_per_image": 256, "box_batch_size_per_image": 256, "box_detections_per_img": 50,
 }
 
+def _gpu(note: str, *, train_images: int, test_images: int, iterations: int, warmup_iters: int,
+         pose_warmup_iters: int, checkpoint_every: int) -> dict[str, Any]:
+    """A GPU budget: 320x240 images, a ResNet-18-FPN at batch 8, a joint stage then a pose stage of
+    ``iterations`` each (the pose stage on full forward passes, without a feature cache)."""
+    return {
+        "train_images": train_images, "test_images": test_images, "image_size": [320, 240],
+        "base": {"model": "posercnn_resnet18_fpn", "min_size": 240, "max_size": 320, "model_kwargs": _GPU_MODEL,
+                 "batch_size": 8, "lr": 0.02, "warmup_iters": warmup_iters, "lr_schedule": "cosine",
+                 "clip_grad_norm": 10.0, "checkpoint_every": checkpoint_every, "log_every": 50, "workers": 4},
+        "stages": [{"name": "detector", "trainable": "all", "iterations": iterations, "pose_rois_per_image": 64,
+                    "pose_gt_jitter": 4},
+                   {"name": "pose", "trainable": "pose", "iterations": iterations, "optimizer": "adamw", "lr": 1e-3,
+                    "warmup_iters": pose_warmup_iters, "pose_gt_jitter": 32, "pose_rois_per_image": 256}],
+        "note": note,
+    }
+
+
 def _cpu_long(note: str, *, pose_iterations: int, eval_every: int, detector_iterations: int = 600,
               **extra: Any) -> dict[str, Any]:
     """A ``shared_detector`` budget on the demo's model: 1,200 images, 600 detector iterations, a
@@ -148,33 +165,16 @@ BUDGETS: dict[str, dict[str, Any]] = {
     # cosine schedule, 1,800 in all), then pose3x's pose stage: whether better features are what
     # the pose head lacks (it fits its training images no better than the test images).
     "cpu-long-det3x": _cpu_long("cpu-long's data, its shared detector continued for 1,200 more iterations "
-                                "(1,800 in all), pose3x's pose stage", pose_iterations=2700, eval_every=450, detector_iterations=1200,
-                                detector_continues="cpu-long"),
-    "gpu": {
-        "train_images": 4000, "test_images": 200, "image_size": [320, 240],
-        "base": {"model": "posercnn_resnet18_fpn", "min_size": 240, "max_size": 320, "model_kwargs": _GPU_MODEL,
-                 "batch_size": 8, "lr": 0.02, "warmup_iters": 200, "lr_schedule": "cosine", "clip_grad_norm": 10.0,
-                 "checkpoint_every": 500, "log_every": 50, "workers": 4},
-        "stages": [{"name": "detector", "trainable": "all", "iterations": 6000, "pose_rois_per_image": 64,
-                    "pose_gt_jitter": 4},
-                   {"name": "pose", "trainable": "pose", "iterations": 6000, "optimizer": "adamw", "lr": 1e-3,
-                    "warmup_iters": 100, "pose_gt_jitter": 32, "pose_rois_per_image": 256}],
-        "note": "one GPU, a few hours per run (not yet run)",
-    },
+                                "(1,800 in all), pose3x's pose stage", pose_iterations=2700, eval_every=450,
+                                detector_iterations=1200, detector_continues="cpu-long"),
+    "gpu": _gpu("one GPU, a few hours per run (not yet run)", train_images=4000, test_images=200, iterations=6000,
+                warmup_iters=200, pose_warmup_iters=100, checkpoint_every=500),
     # What fits one short GPU lease (benchmarks/gpu_check.sh): the gpu budget's model and batch,
     # a tenth of its iterations and a quarter of its data (rendered on one CPU process first).
     # A first look at the full suite, not its result.
-    "gpu-short": {
-        "train_images": 1000, "test_images": 100, "image_size": [320, 240],
-        "base": {"model": "posercnn_resnet18_fpn", "min_size": 240, "max_size": 320, "model_kwargs": _GPU_MODEL,
-                 "batch_size": 8, "lr": 0.02, "warmup_iters": 100, "lr_schedule": "cosine", "clip_grad_norm": 10.0,
-                 "checkpoint_every": 250, "log_every": 50, "workers": 4},
-        "stages": [{"name": "detector", "trainable": "all", "iterations": 600, "pose_rois_per_image": 64,
-                    "pose_gt_jitter": 4},
-                   {"name": "pose", "trainable": "pose", "iterations": 600, "optimizer": "adamw", "lr": 1e-3,
-                    "warmup_iters": 50, "pose_gt_jitter": 32, "pose_rois_per_image": 256}],
-        "note": "one GPU, a few minutes per run: sized for a 15-minute device lease (not yet run)",
-    },
+    "gpu-short": _gpu("one GPU, a few minutes per run: sized for a 15-minute device lease (not yet run)",
+                      train_images=1000, test_images=100, iterations=600, warmup_iters=100, pose_warmup_iters=50,
+                      checkpoint_every=250),
 }
 
 #: Headline metrics, in table order: (key, label, digits).
@@ -649,8 +649,8 @@ def _markdown(doc: dict[str, Any]) -> str:
                   "(about a minute) is not counted."]
     if budget.get("detector_continues"):
         lines += ["", f"The `{budget['stages'][0]['name']}` stage starts from budget "
-                  f"`{budget['detector_continues']}`'s trained detector (same data and seed) and its schedule restarts (warm-up, then cosine); the "
-                  "training time includes that detector's iterations."]
+                  f"`{budget['detector_continues']}`'s trained detector (same data and seed) and its schedule "
+                  "restarts (warm-up, then cosine); the training time includes that detector's iterations."]
     lines += ["", "Variant overrides: " + "; ".join(f"`{k}`: `{json.dumps(v)}`" for k, v in doc["variants"].items()),
               "", "## Runs", "", "| seed | variant | ADD AUC | ADD-S AUC | median rot. (deg) | train (min) |",
               "| ---: | --- | ---: | ---: | ---: | ---: |"]
