@@ -399,9 +399,7 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
         fit_constant_pose_codes,
         pose_errors_on_gt_boxes,
     )
-    from torchvision_pose.engine.builders import load_trained_model
-    from torchvision_pose.engine.distributed import resolve_device
-    from torchvision_pose.engine.run import build_datasets, train
+    from torchvision_pose.engine.run import train
 
     run_dir = _run_dir(work, suite, budget, seed, variant)
     result_path = run_dir / "result.json"
@@ -409,9 +407,7 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
     if result_path.exists():
         result = json.loads(result_path.read_text())
         if TRAIN_FIT not in result["metrics"]:  # a run from before the diagnostic: add it
-            dev = resolve_device(device)
-            model, objects, _ = load_trained_model(configs[-1].output + "/checkpoint.pt", device=dev)
-            data = build_datasets(configs[-1].replace(val_split="test", augment=False), objects=objects)
+            model, objects, data, dev = _trained(configs[-1], device)
             result["metrics"][TRAIN_FIT] = _train_fit(model, data, dev)
             _write_json(result_path, result)
         return result
@@ -439,10 +435,7 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
                           or _legacy_step_time(Path(prior.output)), "final_losses": res.losses, "shared": True,
                           "curve": []})
     train_seconds = sum((s["mean_step_time_s"] or 0.0) * s["iterations"] for s in stages)
-    dev = resolve_device(device)
-    model, objects, _ = load_trained_model(configs[-1].output + "/checkpoint.pt", device=dev)
-    data_cfg = configs[-1].replace(val_split="test", augment=False)
-    data = build_datasets(data_cfg, objects=objects)
+    model, objects, data, dev = _trained(configs[-1], device)
     learned = _evaluate(model, data.val, objects, dev)
     learned["train_minutes"] = train_seconds / 60.0
     learned["gt_median_rotation_error_deg"] = pose_errors_on_gt_boxes(model, data.val, dev)["median_rotation_error_deg"]
@@ -459,6 +452,19 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
               "constant_codes": {"rot": rot.tolist(), "trans": trans.tolist()}}
     _write_json(result_path, result)
     return result
+
+
+def _trained(last_stage: Any, device: str) -> tuple[torch.nn.Module, Any, Any, torch.device]:
+    """A run's trained model (its last stage's checkpoint), objects, unaugmented train / test
+    datasets and device."""
+    from torchvision_pose.engine.builders import load_trained_model
+    from torchvision_pose.engine.distributed import resolve_device
+    from torchvision_pose.engine.run import build_datasets
+
+    dev = resolve_device(device)
+    model, objects, _ = load_trained_model(last_stage.output + "/checkpoint.pt", device=dev)
+    data = build_datasets(last_stage.replace(val_split="test", augment=False), objects=objects)
+    return model, objects, data, dev
 
 
 def _write_json(path: Path, doc: dict[str, Any]) -> None:
@@ -590,9 +596,7 @@ def write_report(out: Path, results: list[dict[str, Any]], plan: list[tuple[int,
     }
     out.mkdir(parents=True, exist_ok=True)
     stem = _stem(args.budget)
-    tmp = out / f"{stem}.json.tmp"
-    tmp.write_text(json.dumps(doc, indent=1) + "\n")
-    os.replace(tmp, out / f"{stem}.json")
+    _write_json(out / f"{stem}.json", doc)
     (out / f"{stem}.md").write_text(_markdown(doc))
     _plot(out / f"{stem}_curves.png", results)
     return doc
