@@ -809,11 +809,11 @@ def _pose_features(model: nn.Module, images: list[Tensor], targets: Any, intrins
         lambda _m, _a, out: captured.__setitem__("x", out.detach().clone())
     )
     try:
-        with torch.no_grad():
+        with torch.no_grad():  # not inference_mode: autograd can save a no_grad tensor in the timed backward
             model(images, targets) if intrinsics_ is None else model(images, intrinsics=intrinsics_)
     finally:
         handle.remove()
-    return captured["x"].clone()  # a normal tensor (not an inference one), so autograd can save it
+    return captured["x"]
 
 
 def bench_denormals(
@@ -1359,7 +1359,8 @@ def verdicts(result: dict[str, Any]) -> list[str]:
         in_call = _in_call(r)
         if in_call:
             ok = in_call["overhead"] <= t_inf
-            line += (f" In-call estimate (the pose branch's share of each posercnn call, {in_call['pose_ms_per_image']:.0f} "
+            line += (" In-call estimate (the pose branch's share of each posercnn call, "
+                     f"{in_call['pose_ms_per_image']:.0f} "
                      f"ms per image): {in_call['overhead']:.3f}x, rounds {min(in_call['per_round']):.3f}-"
                      f"{max(in_call['per_round']):.3f}, {'within' if ok else 'over'} the target.")
         lines.append(line)
@@ -1553,7 +1554,8 @@ def analysis(result: dict[str, Any]) -> list[str]:
                if cap else "")
             + ". Per the profile (run at the cap), the pose branch's backward is most of its cost: RoIAlign's "
             "backward into the FPN maps (`pose_roi_pool`), the non-local block's and the convolutions'. Options "
-            "(in `torchvision_pose/models`): a lower `pose_rois_per_image` (e.g. 32, linear saving), `pose_head_channels=128` "
+            "(in `torchvision_pose/models`): a lower `pose_rois_per_image` (e.g. 32, linear saving), "
+            "`pose_head_channels=128` "
             "(`conv_channels` in the PoseHead table).",
         ]
     return out
@@ -1608,7 +1610,8 @@ def _denormal_lines(den: dict[str, Any]) -> list[str]:
         "and its backward multiplies them by gradients into the subnormal range, where x86 CPUs take a "
         "microcode assist per operand. The block raises each affinity row to at least "
         "`max + 2 ln(eps) - ln(N)` before the softmax (a raised weight is at most `eps^2 / N` before and "
-        "after), and the last column is what that saves. With untrained weights the scale of the FPN features is arbitrary (the affinity "
+        "after), and the last column is what that saves. With untrained weights the scale of the FPN features "
+        "is arbitrary (the affinity "
         "ranges above differ by backbone by orders of magnitude), so how sharp a trained model's attention "
         "gets is not measured here.",
     ]
