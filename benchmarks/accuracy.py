@@ -19,7 +19,9 @@ Variants, trained with the same data, seed and budget, evaluated with ``PoseEval
 4. ``roi_nl``: the paper's full model (+ non-local self-attention);
 5. ``roi_nl_sym`` (the symmetric loss on symmetric objects) and ``roi_nl_6d`` (6D rotation output);
 6. ``roi_nl_scaled``, not in the paper: the full model with its non-local affinities divided by
-   ``sqrt(d)`` (``non_local_scale=True``), run with every seed like 2-4.
+   ``sqrt(d)`` (``non_local_scale=True``), run with every seed like 2-4;
+7. ``roi_nl_wide``, not in the paper: the full model with the library's default pose head
+   (256-channel convolutions, 1024 features) instead of a budget's narrower one, a capacity probe.
 
 The schedule of a budget (``BUDGETS``) is staged as the demo's: detector and pose head jointly,
 then the pose head alone on many jittered ground-truth RoIs (``docs/training.md``). Each run lives
@@ -82,12 +84,17 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # Not in the paper: its affinities divided by sqrt(d), as Transformer attention does, to test
     # whether the unscaled block's nearly one-hot attention is why it adds nothing here.
     "roi_nl_scaled": {"non_local": True, "model_kwargs": {"non_local_scale": True}},
+    # Not in the paper: the full model with the library's default pose head width (256-channel
+    # convolutions, a 1024-long representation) where the CPU budgets use 128 and 512, to test
+    # whether the head's capacity is why rotation underfits the training images. Only the pose
+    # branch changes, so it starts from the same detector weights as every other variant.
+    "roi_nl_wide": {"non_local": True, "model_kwargs": {"pose_head_channels": 256, "pose_representation_size": 1024}},
 }
 #: Variants run with every seed (the comparison the targets ask a spread for); the others run
 #: with the first seed only.
 SEEDED_VARIANTS = ("direct", "roi", "roi_nl", "roi_nl_scaled")
 #: Run order within a seed: the comparison first.
-ORDER = ("roi_nl", "roi", "direct", "roi_nl_sym", "roi_nl_6d", "roi_nl_scaled")
+ORDER = ("roi_nl", "roi", "direct", "roi_nl_sym", "roi_nl_6d", "roi_nl_scaled", "roi_nl_wide")
 #: The paper's full model (its detector stage is the shared one of a ``shared_detector`` budget).
 FULL_MODEL = "roi_nl"
 DETECTOR_WEIGHTS = "detector_weights.pt"
@@ -566,6 +573,15 @@ def target_checks(table: dict[str, dict[str, Any]]) -> list[str]:
                         is not None else "")
                      + (f"; median rotation error {rot_sc:.1f} deg vs roi's {rot_no:.1f}"
                         if rot_sc is not None and rot_no is not None else ""))
+    rot_wide, fit_wide, fit_nl = (mean("roi_nl_wide", "median_rotation_error_deg"), mean("roi_nl_wide", TRAIN_FIT),
+                                  mean(full, TRAIN_FIT))
+    if rot_wide is not None and rot is not None:
+        a_wide = table["roi_nl_wide"].get("auc_add")
+        lines.append(f"- the wide pose head (not in the paper): median rotation error {rot_wide:.1f} deg vs roi_nl's "
+                     f"{rot:.1f}" + (f", on training images {fit_wide:.1f} vs {fit_nl:.1f}"
+                                     if fit_wide is not None and fit_nl is not None else "")
+                     + (f"; ADD AUC {a_wide['mean'] - a_nl['mean']:+.1f} points against roi_nl"
+                        if a_wide and a_wide["mean"] is not None and a_nl and a_nl["mean"] is not None else ""))
     return lines
 
 

@@ -90,7 +90,7 @@ def test_plan_runs_the_comparison_with_every_seed_and_extras_once():
     acc = _load_module()
     plan = acc.planned_runs([0, 1], list(acc.VARIANTS))
     assert plan == [(0, "roi_nl"), (0, "roi"), (0, "direct"), (0, "roi_nl_sym"), (0, "roi_nl_6d"),
-                    (0, "roi_nl_scaled"), (1, "roi_nl"), (1, "roi"), (1, "direct"), (1, "roi_nl_scaled")]
+                    (0, "roi_nl_scaled"), (0, "roi_nl_wide"), (1, "roi_nl"), (1, "roi"), (1, "direct"), (1, "roi_nl_scaled")]
     assert acc.planned_runs([3], ["direct"]) == [(3, "direct")]
 
 
@@ -123,6 +123,14 @@ def test_target_checks_say_met_or_missed_by_how_much():
     scaled = acc.target_checks(table)[5]
     assert "+3.0 points against roi" in scaled and "-2.0 against the unscaled roi_nl" in scaled
     assert "11.0 deg vs roi's 14.0" in scaled
+    assert len(acc.target_checks(table)) == 6  # no wide variant run: no line for it
+    table["roi_nl_wide"] = {"auc_add": _row(58.0, None, 1), "median_rotation_error_deg": _row(9.0, None, 1),
+                            acc.TRAIN_FIT: _row(7.0, None, 1)}
+    wide = acc.target_checks(table)[6]
+    assert "9.0 deg vs roi_nl's 12.5" in wide and "+3.0 points against roi_nl" in wide
+    assert "on training images" not in wide  # roi_nl has no fit diagnostic in this table
+    table["roi_nl"][acc.TRAIN_FIT] = _row(10.0, 1.0, 2)
+    assert "on training images 7.0 vs 10.0" in acc.target_checks(table)[6]
 
 
 def test_a_variant_adds_its_model_kwargs_to_the_budgets(tmp_path):
@@ -134,6 +142,11 @@ def test_a_variant_adds_its_model_kwargs_to_the_budgets(tmp_path):
         assert cfg.builder_kwargs()["non_local_scale"] is True and cfg.non_local
     plain = acc._stage_configs("tabletop", "smoke", 0, "roi_nl", tmp_path, "cpu")
     assert plain[-1].model_kwargs == budget
+    # With a shared detector only the pose stage widens: the detector is the full model's, shared.
+    detector, pose = acc._stage_configs("tabletop", "cpu-long", 0, "roi_nl_wide", tmp_path, "cpu")
+    shared = acc.BUDGETS["cpu-long"]["base"]["model_kwargs"]
+    assert detector.model_kwargs == shared and detector.output.endswith("shared_detector")
+    assert pose.model_kwargs == {**shared, "pose_head_channels": 256, "pose_representation_size": 1024}
 
 
 @pytest.mark.slow
