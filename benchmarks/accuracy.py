@@ -189,12 +189,15 @@ METRICS = (
     ("auc_add", "ADD AUC", 1), ("auc_adds", "ADD-S AUC", 1), ("add_or_adds_0.1d", "ADD(-S) 0.1d", 1),
     ("5cm5deg", "5cm5deg", 1), ("median_rotation_error_deg", "median rot. (deg)", 1),
     ("median_translation_error_m", "median trans. (cm)", 1), ("gt_median_rotation_error_deg", "GT-box rot. (deg)", 1),
+    ("gt_median_rotation_error_sym_deg", "GT-box rot., symmetry-aware (deg)", 1),
     ("train_gt_median_rotation_error_deg", "GT-box rot., train images (deg)", 1),
     ("det_precision", "det. precision", 1), ("det_recall", "det. recall", 1), ("train_minutes", "train (min)", 1),
 )
 CURVE_THRESHOLDS = np.linspace(0.0, 0.1, 101)
 #: The learned variants' fit diagnostic (``_train_fit``), added to older results on resume.
 TRAIN_FIT = "train_gt_median_rotation_error_deg"
+#: The ground-truth-box errors on the test split (``_gt_errors``), also added to older results on resume.
+GT_SYM, GT_PER_OBJECT = "gt_median_rotation_error_sym_deg", "gt_per_object"
 
 
 # ----------------------------------------------------------------------------------------- plan
@@ -400,12 +403,7 @@ def _finite(v: Any) -> Any:
 
 def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device: str) -> dict[str, Any]:
     """Train (or resume) one variant, evaluate it and its box-only floors; writes and returns ``result.json``."""
-    from torchvision_pose.engine.baselines import (
-        box_only_copy,
-        constant_code_copy,
-        fit_constant_pose_codes,
-        pose_errors_on_gt_boxes,
-    )
+    from torchvision_pose.engine.baselines import box_only_copy, constant_code_copy, fit_constant_pose_codes
     from torchvision_pose.engine.run import train
 
     run_dir = _run_dir(work, suite, budget, seed, variant)
@@ -413,9 +411,18 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
     configs = _stage_configs(suite, budget, seed, variant, work, device)
     if result_path.exists():
         result = json.loads(result_path.read_text())
-        if TRAIN_FIT not in result["metrics"]:  # a run from before the diagnostic: add it
+        missing_fit, missing_gt = TRAIN_FIT not in result["metrics"], GT_SYM not in result["metrics"]
+        if missing_fit or missing_gt:  # a run from before these diagnostics: add them
             model, objects, data, dev = _trained(configs[-1], device)
-            result["metrics"][TRAIN_FIT] = _train_fit(model, data, dev)
+            if missing_fit:
+                result["metrics"][TRAIN_FIT] = _train_fit(model, data, dev)
+            if missing_gt:
+                codes = result["constant_codes"]
+                rot = torch.tensor(codes["rot"], dtype=torch.float64)
+                trans = torch.tensor(codes["trans"], dtype=torch.float64)
+                for part, m in (("metrics", model), ("box_only", constant_code_copy(model, rot, trans)),
+                                ("box_only_zero", box_only_copy(model))):
+                    result[part].update(_gt_errors(m, data, dev))
             _write_json(result_path, result)
         return result
     t0 = time.perf_counter()
@@ -445,14 +452,12 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
     model, objects, data, dev = _trained(configs[-1], device)
     learned = _evaluate(model, data.val, objects, dev)
     learned["train_minutes"] = train_seconds / 60.0
-    learned["gt_median_rotation_error_deg"] = pose_errors_on_gt_boxes(model, data.val, dev)["median_rotation_error_deg"]
+    learned.update(_gt_errors(model, data, dev))
     learned[TRAIN_FIT] = _train_fit(model, data, dev)
     rot, trans = fit_constant_pose_codes(data.train, objects, model.pose_coder)
     floors = {}
     for name, baseline in (("box_only", constant_code_copy(model, rot, trans)), ("box_only_zero", box_only_copy(model))):
-        floors[name] = _evaluate(baseline, data.val, objects, dev)
-        floors[name]["gt_median_rotation_error_deg"] = pose_errors_on_gt_boxes(
-            baseline, data.val, dev)["median_rotation_error_deg"]
+        floors[name] = {**_evaluate(baseline, data.val, objects, dev), **_gt_errors(baseline, data, dev)}
     result = {"suite": suite, "budget": budget, "seed": seed, "variant": variant,
               "overrides": VARIANTS[variant], "stages": stages, "wall_seconds_this_invocation": time.perf_counter() - t0,
               "metrics": learned, **floors,
@@ -478,6 +483,16 @@ def _write_json(path: Path, doc: dict[str, Any]) -> None:
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(doc, indent=1) + "\n")
     os.replace(tmp, path)
+
+
+def _gt_errors(model: torch.nn.Module, data: Any, device: torch.device) -> dict[str, Any]:
+    """Median rotation errors (degrees) on the test split's ground-truth boxes: all instances, plain
+    and symmetry-aware, and per object (``pose_errors_on_gt_boxes``)."""
+    from torchvision_pose.engine.baselines import pose_errors_on_gt_boxes
+
+    gt = pose_errors_on_gt_boxes(model, data.val, device)
+    return {"gt_median_rotation_error_deg": gt["median_rotation_error_deg"], GT_SYM: gt["median_rotation_error_sym_deg"],
+            GT_PER_OBJECT: gt["per_class"]}
 
 
 def _train_fit(model: torch.nn.Module, data: Any, device: torch.device) -> float:
@@ -522,6 +537,28 @@ def aggregate(results: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
         if name in rows:
             out[name] = {key: _stats([_metric(m, key) for m in rows[name]]) for key, _, _ in METRICS}
             out[name]["seeds"] = len(rows[name])
+    return out
+
+
+def per_object(results: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
+    """Per variant (and the box-only floors) and object: the GT-box median rotation errors on the
+    test split over seeds (``rot``; ``sym``, symmetry-aware) and whether the object has symmetries."""
+    rows: dict[str, list[dict[str, Any]]] = {}
+    for r in results:
+        parts = [(r["variant"], "metrics")]
+        if r["variant"] == FULL_MODEL:
+            parts += [("box-only", "box_only"), ("box-only (zero code)", "box_only_zero")]
+        for name, part in parts:
+            if GT_PER_OBJECT in r[part]:
+                rows.setdefault(name, []).append(r[part][GT_PER_OBJECT])
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for name in ("box-only", "box-only (zero code)", *ORDER):
+        if name not in rows:
+            continue
+        objects = sorted({o for seed in rows[name] for o in seed})
+        out[name] = {o: {"rot": _stats([s[o]["median_rotation_error_deg"] if o in s else None for s in rows[name]]),
+                         "sym": _stats([s[o]["median_rotation_error_sym_deg"] if o in s else None for s in rows[name]]),
+                         "symmetric": any(s[o]["symmetric"] for s in rows[name] if o in s)} for o in objects}
     return out
 
 
@@ -607,7 +644,8 @@ def write_report(out: Path, results: list[dict[str, Any]], plan: list[tuple[int,
         "load_average": list(os.getloadavg()), "suite": args.suite, "suite_settings": SUITES[args.suite],
         "budget": args.budget, "budget_settings": BUDGETS[args.budget], "variants": VARIANTS,
         "seeds": args.seeds, "planned_runs": [list(p) for p in plan], "finished_runs": sorted(list(d) for d in done),
-        "complete": all(p in done for p in plan), "table": table, "targets": target_checks(table), "runs": results,
+        "complete": all(p in done for p in plan), "table": table, "targets": target_checks(table),
+        "per_object": per_object(results), "runs": results,
         "elapsed_seconds_this_invocation": time.perf_counter() - started,
     }
     out.mkdir(parents=True, exist_ok=True)
@@ -651,6 +689,7 @@ def _markdown(doc: dict[str, Any]) -> str:
     ]
     for name, row in doc["table"].items():
         lines.append(f"| {name} | {row['seeds']} | " + " | ".join(_fmt(row[k], d) for k, _, d in METRICS) + " |")
+    lines += _per_object_lines(doc.get("per_object", {}))
     lines += ["", "## Targets", "", *doc["targets"], "",
               "## Schedule", "",
               f"{budget['train_images']} training and {budget['test_images']} test images of "
@@ -683,6 +722,29 @@ def _markdown(doc: dict[str, Any]) -> str:
                      f"{cell(m.get('median_rotation_error_deg'))} | {cell(m['train_minutes'])} |")
     lines += ["", f"![accuracy curves]({_stem(doc['budget'])}_curves.png)", ""]
     return "\n".join(lines)
+
+
+def _per_object_lines(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
+    """The per-object GT-box rotation table (empty without per-object results)."""
+    objects = sorted({o for row in table.values() for o in row})
+    if not objects:
+        return []
+    symmetric = {o for row in table.values() for o, v in row.items() if v["symmetric"]}
+    lines = ["", "Median rotation error (deg) per object on the test split's ground-truth boxes (the pose head apart "
+             "from detection), mean over seeds; for an object with symmetries (" + (", ".join(sorted(symmetric))
+             or "none here") + ") also symmetry-aware, the smallest error over its symmetry transforms, after the "
+             "slash.", "", "| variant | " + " | ".join(objects) + " |", "| --- | " + " | ".join("---:" for _ in objects)
+             + " |"]
+    for name, row in table.items():
+        cells = []
+        for o in objects:
+            v = row.get(o)
+            if v is None or v["rot"]["mean"] is None:
+                cells.append("-")
+            else:
+                cells.append(f"{v['rot']['mean']:.1f}" + (f" / {v['sym']['mean']:.1f}" if o in symmetric else ""))
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _plot(path: Path, results: list[dict[str, Any]]) -> None:

@@ -50,9 +50,12 @@ def test_smoke_run_writes_every_number(smoke):
     for run in doc["runs"]:
         for part in ("metrics", "box_only", "box_only_zero"):
             m = run[part]
-            for key in ("auc_add", "auc_adds", "add_or_adds_0.1d", "5cm5deg", "gt_median_rotation_error_deg"):
+            for key in ("auc_add", "auc_adds", "add_or_adds_0.1d", "5cm5deg", "gt_median_rotation_error_deg",
+                        "gt_median_rotation_error_sym_deg"):
                 assert isinstance(m[key], float) and math.isfinite(m[key]), (part, key, m[key])
             assert 0 <= m["auc_adds"] <= 100 and len(m["curves"]["adds"]) == 101
+            assert m["gt_median_rotation_error_sym_deg"] <= m["gt_median_rotation_error_deg"] + 1e-9
+            assert m["gt_per_object"] and all(v["num_instances"] > 0 for v in m["gt_per_object"].values())
         assert [s["name"] for s in run["stages"]] == ["detector", "pose"]
         assert run["metrics"]["train_minutes"] > 0
         fit = run["metrics"]["train_gt_median_rotation_error_deg"]
@@ -64,6 +67,7 @@ def test_smoke_run_writes_every_number(smoke):
     assert direct["constant_codes"] != full["constant_codes"]
     md = (tmp / "out" / "accuracy_smoke.md").read_text()
     assert md.startswith("# Accuracy: the ablation on a synthetic suite") and "| roi_nl | 1 |" in md
+    assert "Median rotation error (deg) per object" in md and set(doc["per_object"]) == set(doc["table"])
     assert (tmp / "out" / "accuracy_smoke_curves.png").stat().st_size > 1000
     assert "seed 0 roi_nl" in proc.stdout and "seed 0 direct" in proc.stdout
 
@@ -76,14 +80,26 @@ def test_second_invocation_resumes(smoke):
     assert "seed 0 roi_nl" not in proc.stdout and "seed 0 direct" not in proc.stdout  # nothing retrained
     again = json.loads((tmp / "out" / "accuracy_smoke.json").read_text())
     assert again["runs"] == doc["runs"]
-    # A result from before the train-images diagnostic gets it on resume, without retraining.
+    # A result from before the diagnostics (train images; test GT boxes symmetry-aware and per object)
+    # gets them on resume, without retraining.
     result = tmp / "work" / "tabletop" / "smoke" / "seed0" / "direct" / "result.json"
+    full = json.loads(result.read_text())
     old = json.loads(result.read_text())
-    fit = old["metrics"].pop("train_gt_median_rotation_error_deg")
+    old["metrics"].pop("train_gt_median_rotation_error_deg")
+    for part in ("metrics", "box_only", "box_only_zero"):
+        for key in ("gt_median_rotation_error_sym_deg", "gt_per_object"):
+            old[part].pop(key)
     result.write_text(json.dumps(old))
     proc = _run(tmp)
     assert proc.returncode == 0 and "seed 0 direct" not in proc.stdout, proc.stderr[-3000:]
-    assert json.loads(result.read_text())["metrics"]["train_gt_median_rotation_error_deg"] == pytest.approx(fit)
+    back = json.loads(result.read_text())
+    for part in ("metrics", "box_only", "box_only_zero"):
+        assert back[part].keys() == full[part].keys()
+        for key in ("train_gt_median_rotation_error_deg", "gt_median_rotation_error_sym_deg"):
+            assert back[part].get(key) == pytest.approx(full[part].get(key)), (part, key)
+        assert back[part]["gt_per_object"].keys() == full[part]["gt_per_object"].keys()
+        for name, errors in full[part]["gt_per_object"].items():
+            assert back[part]["gt_per_object"][name] == pytest.approx(errors), (part, name)
 
 
 def test_plan_runs_the_comparison_with_every_seed_and_extras_once():
@@ -96,6 +112,32 @@ def test_plan_runs_the_comparison_with_every_seed_and_extras_once():
 
 def _row(mean, std, n):
     return {"mean": mean, "std": std, "n": n, "values": []}
+
+
+def _per_object_result(variant, seed, can_raw, can_sym, mug):
+    def objects(scale):
+        return {"can": {"median_rotation_error_deg": can_raw * scale, "median_rotation_error_sym_deg": can_sym * scale,
+                        "num_instances": 5, "symmetric": True},
+                "mug": {"median_rotation_error_deg": mug * scale, "median_rotation_error_sym_deg": mug * scale,
+                        "num_instances": 7, "symmetric": False}}
+    return {"variant": variant, "seed": seed, "metrics": {"gt_per_object": objects(1.0)},
+            "box_only": {"gt_per_object": objects(3.0)}, "box_only_zero": {"gt_per_object": objects(4.0)}}
+
+
+def test_per_object_table_averages_seeds_and_shows_symmetry_aware_errors_of_symmetric_objects():
+    acc = _load_module()
+    results = [_per_object_result("roi_nl", 0, 80.0, 10.0, 20.0), _per_object_result("roi_nl", 1, 90.0, 14.0, 30.0),
+               _per_object_result("roi", 0, 70.0, 8.0, 40.0),
+               {"variant": "direct", "seed": 0, "metrics": {}}]  # a result from before the diagnostic
+    table = acc.per_object(results)
+    assert list(table) == ["box-only", "box-only (zero code)", "roi_nl", "roi"]  # floors from the full model only
+    assert table["roi_nl"]["can"]["rot"]["mean"] == pytest.approx(85.0)
+    assert table["roi_nl"]["can"]["sym"]["std"] == pytest.approx(2.0 ** 0.5 * 2.0)
+    assert table["box-only"]["mug"]["rot"]["mean"] == pytest.approx(75.0)
+    lines = acc._per_object_lines(table)
+    assert "| variant | can | mug |" in lines and "(can)" in lines[1]
+    assert "| roi_nl | 85.0 / 12.0 | 25.0 |" in lines and "| roi | 70.0 / 8.0 | 40.0 |" in lines
+    assert acc._per_object_lines(acc.per_object(results[-1:])) == []
 
 
 def test_target_checks_say_met_or_missed_by_how_much():

@@ -139,3 +139,60 @@ def test_constant_code_copy_predicts_the_codes():
         constant_code_copy(model, torch.ones(n, 6), trans)
     with pytest.raises(ValueError, match=rf"one row per label, len\(objects\) \+ 1 = {n}, instead got 2"):
         constant_code_copy(model, rot[:2], trans[:2])
+
+
+class _FixedPoses(torch.nn.Module):
+    """A stand-in model whose ``predict_poses`` returns given rotations, one tensor per image."""
+
+    def __init__(self, objects, rotations):
+        super().__init__()
+        self.objects = objects
+        self.rotations = list(rotations)
+
+    def predict_poses(self, images, boxes, labels, intrinsics):
+        i = self.calls = getattr(self, "calls", -1) + 1
+        return [{"rotations": self.rotations[i].float(), "translations": torch.zeros(boxes[0].shape[0], 3)}]
+
+
+def test_pose_errors_on_gt_boxes_symmetry_aware_and_per_class_against_scipy():
+    from scipy.spatial.transform import Rotation
+
+    from torchvision_pose.objects import ObjectSet, continuous_symmetries
+
+    g = torch.Generator().manual_seed(3)
+    objects = ObjectSet.from_points(
+        [torch.rand(50, 3, generator=g) * 0.1, torch.rand(50, 3, generator=g) * 0.1], names=["box", "can"],
+        num_points=16, symmetries=[None, continuous_symmetries([0, 0, 1], [0, 0, 0], 36)])
+    gt = Rotation.random(6, random_state=1)
+    # the can's predictions are its ground truth turned about its axis (by a symmetry step for one of
+    # them, between steps for the other) and tilted; the box's, arbitrary turns
+    turns = Rotation.from_euler("z", np.array([[50.0], [35.0], [20.0], [0.0], [90.0], [10.0]]), degrees=True)
+    tilt = Rotation.from_euler("x", np.array([[0.0], [0.0], [8.0], [0.0], [0.0], [0.0]]), degrees=True)
+    pred = gt * turns * tilt
+    labels = torch.tensor([2, 2, 2, 1, 1, 1])
+    K = torch.tensor([[500.0, 0.0, 160.0], [0.0, 500.0, 120.0], [0.0, 0.0, 1.0]])
+    targets = [{"boxes": torch.tensor([[10.0, 10.0, 50.0, 50.0]] * 3), "labels": labels[i : i + 3],
+                "rotations": torch.from_numpy(gt[i : i + 3].as_matrix()).float(), "translations": torch.zeros(3, 3),
+                "intrinsics": K} for i in (0, 3)]
+    predictions = [torch.from_numpy(pred[i : i + 3].as_matrix()) for i in (0, 3)]
+    errors = pose_errors_on_gt_boxes(_FixedPoses(objects, predictions), _Items(targets), torch.device("cpu"))
+
+    raw = np.rad2deg((pred.inv() * gt).magnitude())
+    steps = Rotation.from_euler("z", np.arange(36)[:, None] * 10.0, degrees=True)
+    sym = np.array([np.rad2deg(min((pred[j].inv() * gt[j] * s).magnitude() for s in steps)) for j in range(3)])
+    np.testing.assert_allclose(sym, [0.0, 5.0, 8.0], atol=1e-4)  # the closed forms: one step, half a step, the tilt
+    tol = 1e-3  # float32 rotations in, as a dataset's
+
+    def lower_median(x):  # torch.median's: the lower of the two middle values of an even count
+        return np.sort(x)[(len(x) - 1) // 2]
+
+    assert errors["num_instances"] == 6
+    assert errors["median_rotation_error_deg"] == pytest.approx(lower_median(raw), abs=tol)
+    assert errors["median_rotation_error_sym_deg"] == pytest.approx(lower_median(np.r_[sym, raw[3:]]), abs=tol)
+    can, box = errors["per_class"]["can"], errors["per_class"]["box"]
+    assert can["num_instances"] == 3 and box["num_instances"] == 3 and can["symmetric"] and not box["symmetric"]
+    assert can["median_rotation_error_deg"] == pytest.approx(lower_median(raw[:3]), abs=tol)
+    assert can["median_rotation_error_sym_deg"] == pytest.approx(5.0, abs=tol)
+    # without symmetries the two errors agree
+    assert box["median_rotation_error_sym_deg"] == pytest.approx(box["median_rotation_error_deg"], abs=1e-9)
+    assert box["median_rotation_error_deg"] == pytest.approx(lower_median(raw[3:]), abs=tol)

@@ -116,21 +116,46 @@ def fit_constant_pose_codes(dataset: Any, objects: Any, coder: Any) -> tuple[Ten
     return rot_codes, trans_codes
 
 
-def pose_errors_on_gt_boxes(model: torch.nn.Module, dataset: Any, device: torch.device) -> dict[str, float]:
+def pose_errors_on_gt_boxes(model: torch.nn.Module, dataset: Any, device: torch.device) -> dict[str, Any]:
     """Median rotation (degrees) and translation (metres) errors of the pose branch on the
-    ground-truth boxes of ``dataset``: pose quality apart from detection."""
+    ground-truth boxes of ``dataset``: pose quality apart from detection.
+
+    Besides the plain geodesic rotation error, ``median_rotation_error_sym_deg`` takes, for an
+    object with symmetries (``model.objects.symmetries``), the smallest error over the ground truth
+    composed with each of its symmetry transforms: a rotation the object's shape cannot tell apart
+    counts as none (with a continuous symmetry sampled in ``S`` steps, up to ``180 / S`` degrees
+    about its axis remain). ``per_class`` has, per object name, both medians, the instance count
+    and whether the object has symmetries.
+    """
     from torchvision_pose.ops import rotation_angle
 
     model.eval()
-    rot, trans = [], []
+    objects = model.objects
+    rot, rot_sym, trans, labels = [], [], [], []
     for i in range(len(dataset)):
         image, target = dataset[i]
         if target["boxes"].shape[0] == 0:
             continue
         out = model.predict_poses([image.to(device)], [target["boxes"].to(device)], [target["labels"].to(device)],
                                   target["intrinsics"].to(device))[0]
-        rot.append(torch.rad2deg(rotation_angle(out["rotations"].cpu().double(), target["rotations"].double())))
+        R_pred, R_gt = out["rotations"].cpu().double(), target["rotations"].double()
+        rot.append(torch.rad2deg(rotation_angle(R_pred, R_gt)))
+        sym = torch.empty_like(rot[-1])
+        for j, k in enumerate(target["labels"].tolist()):
+            S = objects.symmetries[k - 1, : int(objects.num_symmetries[k - 1]), :3, :3].detach().cpu().double()
+            sym[j] = torch.rad2deg(rotation_angle(R_pred[j].expand_as(S), R_gt[j] @ S).min())
+        rot_sym.append(sym)
         trans.append((out["translations"].cpu().double() - target["translations"].double()).norm(dim=-1))
-    r, t = torch.cat(rot), torch.cat(trans)
-    return {"median_rotation_error_deg": float(r.median()), "median_translation_error_m": float(t.median()),
-            "rotation_error_below_30deg": float((r < 30).double().mean() * 100), "num_instances": int(r.numel())}
+        labels.append(target["labels"].cpu())
+    r, r_sym, t, lab = torch.cat(rot), torch.cat(rot_sym), torch.cat(trans), torch.cat(labels)
+    per_class = {}
+    for k in lab.unique().tolist():
+        sel = lab == k
+        per_class[objects.names[k - 1]] = {"median_rotation_error_deg": float(r[sel].median()),
+                                           "median_rotation_error_sym_deg": float(r_sym[sel].median()),
+                                           "num_instances": int(sel.sum()),
+                                           "symmetric": int(objects.num_symmetries[k - 1]) > 1}
+    return {"median_rotation_error_deg": float(r.median()), "median_rotation_error_sym_deg": float(r_sym.median()),
+            "median_translation_error_m": float(t.median()),
+            "rotation_error_below_30deg": float((r < 30).double().mean() * 100), "num_instances": int(r.numel()),
+            "per_class": per_class}

@@ -180,7 +180,7 @@ _BASELINE_KEYS = ("auc_add", "auc_adds", "add_or_adds_0.1d", "5cm5deg", "median_
 
 
 def _comparison_lines(result: dict[str, Any], baselines: dict[str, dict[str, Any]],
-                      gt: dict[str, dict[str, float]]) -> list[str]:
+                      gt: dict[str, dict[str, Any]]) -> list[str]:
     lines = ["## Learned pose against the box-only baselines", "",
              "The baselines are the same model with its pose predictor replaced by a constant code, so the "
              "detections are the same: *box-only* is the identity-and-zero code (rotation = the RoI frame, "
@@ -194,7 +194,8 @@ def _comparison_lines(result: dict[str, Any], baselines: dict[str, dict[str, Any
     lines += ["", f"On the {gt['learned']['num_instances']} ground-truth boxes of the test split (pose head alone, "
               "no detection):", "", "| metric | learned pose head | box-only | fitted constant |",
               "| --- | ---: | ---: | ---: |"]
-    for k in ("median_rotation_error_deg", "median_translation_error_m", "rotation_error_below_30deg"):
+    for k in ("median_rotation_error_deg", "median_rotation_error_sym_deg", "median_translation_error_m",
+              "rotation_error_below_30deg"):
         lines.append(f"| {k} | {_fmt(gt['learned'][k])} | {_fmt(gt['box_only'][k])} | "
                      f"{_fmt(gt['fitted_constant'][k])} |")
     return lines + [""]
