@@ -610,15 +610,26 @@ def target_checks(table: dict[str, dict[str, Any]]) -> list[str]:
                         is not None else "")
                      + (f"; median rotation error {rot_sc:.1f} deg vs roi's {rot_no:.1f}"
                         if rot_sc is not None and rot_no is not None else ""))
-    rot_wide, fit_wide, fit_nl = (mean("roi_nl_wide", "median_rotation_error_deg"), mean("roi_nl_wide", TRAIN_FIT),
-                                  mean(full, TRAIN_FIT))
-    if rot_wide is not None and rot is not None:
-        a_wide = table["roi_nl_wide"].get("auc_add")
-        lines.append(f"- the wide pose head (not in the paper): median rotation error {rot_wide:.1f} deg vs roi_nl's "
-                     f"{rot:.1f}" + (f", on training images {fit_wide:.1f} vs {fit_nl:.1f}"
-                                     if fit_wide is not None and fit_nl is not None else "")
-                     + (f"; ADD AUC {a_wide['mean'] - a_nl['mean']:+.1f} points against roi_nl"
-                        if a_wide and a_wide["mean"] is not None and a_nl and a_nl["mean"] is not None else ""))
+    wide = table.get("roi_nl_wide", {})
+    if wide.get("median_rotation_error_deg", {}).get("mean") is not None and rot is not None:
+        # An extra runs with the first seeds only, so it is compared with the full model on those.
+        n = wide["seeds"]
+
+        def pair(k: str) -> tuple[float, float] | None:
+            w = wide.get(k, {}).get("values", [])[:n]
+            f = table[full].get(k, {}).get("values", [])[:n]
+            if len(w) < n or len(f) < n or any(v is None for v in (*w, *f)):
+                return None
+            return float(np.mean(w)), float(np.mean(f))
+
+        parts = []
+        for key, label, unit in (("median_rotation_error_deg", "median rotation error", " deg"),
+                                 (TRAIN_FIT, "on training images", " deg"), ("auc_add", "ADD AUC", "")):
+            both = pair(key)
+            if both is not None:
+                parts.append(f"{label} {both[0]:.1f}{unit} vs {both[1]:.1f}{unit}")
+        lines.append(f"- the wide pose head (not in the paper) against roi_nl on the same {n} seed(s): "
+                     + "; ".join(parts))
     return lines
 
 

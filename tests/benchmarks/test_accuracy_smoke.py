@@ -110,8 +110,8 @@ def test_plan_runs_the_comparison_with_every_seed_and_extras_once():
     assert acc.planned_runs([3], ["direct"]) == [(3, "direct")]
 
 
-def _row(mean, std, n):
-    return {"mean": mean, "std": std, "n": n, "values": []}
+def _row(mean, std, n, values=()):
+    return {"mean": mean, "std": std, "n": n, "values": list(values)}
 
 
 def _per_object_result(variant, seed, can_raw, can_sym, mug):
@@ -166,13 +166,17 @@ def test_target_checks_say_met_or_missed_by_how_much():
     assert "+3.0 points against roi" in scaled and "-2.0 against the unscaled roi_nl" in scaled
     assert "11.0 deg vs roi's 14.0" in scaled
     assert len(acc.target_checks(table)) == 6  # no wide variant run: no line for it
-    table["roi_nl_wide"] = {"auc_add": _row(58.0, None, 1), "median_rotation_error_deg": _row(9.0, None, 1),
-                            acc.TRAIN_FIT: _row(7.0, None, 1)}
+    # the wide head runs with the first seed only: compared with the full model at that seed
+    table["roi_nl"] = {**table["roi_nl"], "seeds": 2, "median_rotation_error_deg": _row(12.5, 1.0, 2, [11.5, 13.5]),
+                       "auc_add": _row(55.0, 2.0, 2, [53.0, 57.0])}
+    table["roi_nl_wide"] = {"seeds": 1, "auc_add": _row(58.0, None, 1, [58.0]),
+                            "median_rotation_error_deg": _row(9.0, None, 1, [9.0]), acc.TRAIN_FIT: _row(7.0, None, 1, [7.0])}
     wide = acc.target_checks(table)[6]
-    assert "9.0 deg vs roi_nl's 12.5" in wide and "+3.0 points against roi_nl" in wide
+    assert "same 1 seed(s)" in wide and "median rotation error 9.0 deg vs 11.5 deg" in wide
+    assert "ADD AUC 58.0 vs 53.0" in wide
     assert "on training images" not in wide  # roi_nl has no fit diagnostic in this table
-    table["roi_nl"][acc.TRAIN_FIT] = _row(10.0, 1.0, 2)
-    assert "on training images 7.0 vs 10.0" in acc.target_checks(table)[6]
+    table["roi_nl"][acc.TRAIN_FIT] = _row(10.0, 1.0, 2, [9.0, 11.0])
+    assert "on training images 7.0 deg vs 9.0 deg" in acc.target_checks(table)[6]
 
 
 def test_a_variant_adds_its_model_kwargs_to_the_budgets(tmp_path):
