@@ -131,30 +131,30 @@ def pose_errors_on_gt_boxes(model: torch.nn.Module, dataset: Any, device: torch.
 
     model.eval()
     objects = model.objects
-    rot, rot_sym, trans, labels = [], [], [], []
+    R_pred, R_gt, trans, labels = [], [], [], []
     for i in range(len(dataset)):
         image, target = dataset[i]
         if target["boxes"].shape[0] == 0:
             continue
         out = model.predict_poses([image.to(device)], [target["boxes"].to(device)], [target["labels"].to(device)],
                                   target["intrinsics"].to(device))[0]
-        R_pred, R_gt = out["rotations"].cpu().double(), target["rotations"].double()
-        rot.append(torch.rad2deg(rotation_angle(R_pred, R_gt)))
-        sym = torch.empty_like(rot[-1])
-        for j, k in enumerate(target["labels"].tolist()):
-            S = objects.symmetries[k - 1, : int(objects.num_symmetries[k - 1]), :3, :3].detach().cpu().double()
-            sym[j] = torch.rad2deg(rotation_angle(R_pred[j].expand_as(S), R_gt[j] @ S).min())
-        rot_sym.append(sym)
+        R_pred.append(out["rotations"].cpu().double())
+        R_gt.append(target["rotations"].double())
         trans.append((out["translations"].cpu().double() - target["translations"].double()).norm(dim=-1))
         labels.append(target["labels"].cpu())
-    r, r_sym, t, lab = torch.cat(rot), torch.cat(rot_sym), torch.cat(trans), torch.cat(labels)
+    Rp, Rg, t, lab = torch.cat(R_pred), torch.cat(R_gt), torch.cat(trans), torch.cat(labels)
+    r = torch.rad2deg(rotation_angle(Rp, Rg))
+    r_sym = r.clone()
     per_class = {}
     for k in lab.unique().tolist():
         sel = lab == k
+        num_sym = int(objects.num_symmetries[k - 1])
+        if num_sym > 1:  # the ground truth composed with each symmetry, (n, S, 3, 3); the nearest counts
+            R_sym = Rg[sel, None] @ objects.symmetries[k - 1, :num_sym, :3, :3].detach().cpu().double()
+            r_sym[sel] = torch.rad2deg(rotation_angle(Rp[sel, None].expand_as(R_sym), R_sym)).min(dim=1).values
         per_class[objects.names[k - 1]] = {"median_rotation_error_deg": float(r[sel].median()),
                                            "median_rotation_error_sym_deg": float(r_sym[sel].median()),
-                                           "num_instances": int(sel.sum()),
-                                           "symmetric": int(objects.num_symmetries[k - 1]) > 1}
+                                           "num_instances": int(sel.sum()), "symmetric": num_sym > 1}
     return {"median_rotation_error_deg": float(r.median()), "median_rotation_error_sym_deg": float(r_sym.median()),
             "median_translation_error_m": float(t.median()),
             "rotation_error_below_30deg": float((r < 30).double().mean() * 100), "num_instances": int(r.numel()),
