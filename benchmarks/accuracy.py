@@ -403,7 +403,7 @@ def _finite(v: Any) -> Any:
 
 def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device: str) -> dict[str, Any]:
     """Train (or resume) one variant, evaluate it and its box-only floors; writes and returns ``result.json``."""
-    from torchvision_pose.engine.baselines import box_only_copy, constant_code_copy, fit_constant_pose_codes
+    from torchvision_pose.engine.baselines import fit_constant_pose_codes
     from torchvision_pose.engine.run import train
 
     run_dir = _run_dir(work, suite, budget, seed, variant)
@@ -420,8 +420,7 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
                 codes = result["constant_codes"]
                 rot = torch.tensor(codes["rot"], dtype=torch.float64)
                 trans = torch.tensor(codes["trans"], dtype=torch.float64)
-                for part, m in (("metrics", model), ("box_only", constant_code_copy(model, rot, trans)),
-                                ("box_only_zero", box_only_copy(model))):
+                for part, m in (("metrics", model), *_floor_models(model, rot, trans)):
                     result[part].update(_gt_errors(m, data, dev))
             _write_json(result_path, result)
         return result
@@ -456,7 +455,7 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
     learned[TRAIN_FIT] = _train_fit(model, data, dev)
     rot, trans = fit_constant_pose_codes(data.train, objects, model.pose_coder)
     floors = {}
-    for name, baseline in (("box_only", constant_code_copy(model, rot, trans)), ("box_only_zero", box_only_copy(model))):
+    for name, baseline in _floor_models(model, rot, trans):
         floors[name] = {**_evaluate(baseline, data.val, objects, dev), **_gt_errors(baseline, data, dev)}
     result = {"suite": suite, "budget": budget, "seed": seed, "variant": variant,
               "overrides": VARIANTS[variant], "stages": stages, "wall_seconds_this_invocation": time.perf_counter() - t0,
@@ -464,6 +463,14 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
               "constant_codes": {"rot": rot.tolist(), "trans": trans.tolist()}}
     _write_json(result_path, result)
     return result
+
+
+def _floor_models(model: torch.nn.Module, rot: torch.Tensor, trans: torch.Tensor) -> tuple[tuple[str, Any], ...]:
+    """The box-only floors of a trained model, by result key: its copies with the fitted constant
+    codes ``rot``, ``trans`` and with the identity-and-zero code."""
+    from torchvision_pose.engine.baselines import box_only_copy, constant_code_copy
+
+    return ("box_only", constant_code_copy(model, rot, trans)), ("box_only_zero", box_only_copy(model))
 
 
 def _trained(last_stage: Any, device: str) -> tuple[torch.nn.Module, Any, Any, torch.device]:
@@ -524,41 +531,39 @@ def _metric(metrics: dict[str, Any], key: str) -> float | None:
     return metrics.get(key)
 
 
-def aggregate(results: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
-    """Per variant (and the box-only floor, from the full model's runs): mean, spread and values of each metric."""
+def _table_rows(results: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """The metrics of each table row's runs, in run order: every variant's, and the box-only floors'
+    from the full model's runs; rows in table order."""
     rows: dict[str, list[dict[str, Any]]] = {}
     for r in results:
         rows.setdefault(r["variant"], []).append(r["metrics"])
-        if r["variant"] == "roi_nl":
+        if r["variant"] == FULL_MODEL:
             rows.setdefault("box-only", []).append(r["box_only"])
             rows.setdefault("box-only (zero code)", []).append(r["box_only_zero"])
+    return {name: rows[name] for name in ("box-only", "box-only (zero code)", *ORDER) if name in rows}
+
+
+def aggregate(results: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per variant (and the box-only floor, from the full model's runs): mean, spread and values of each metric."""
     out = {}
-    for name in ("box-only", "box-only (zero code)", *ORDER):
-        if name in rows:
-            out[name] = {key: _stats([_metric(m, key) for m in rows[name]]) for key, _, _ in METRICS}
-            out[name]["seeds"] = len(rows[name])
+    for name, metrics in _table_rows(results).items():
+        out[name] = {key: _stats([_metric(m, key) for m in metrics]) for key, _, _ in METRICS}
+        out[name]["seeds"] = len(metrics)
     return out
 
 
 def per_object(results: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
     """Per variant (and the box-only floors) and object: the GT-box median rotation errors on the
     test split over seeds (``rot``; ``sym``, symmetry-aware) and whether the object has symmetries."""
-    rows: dict[str, list[dict[str, Any]]] = {}
-    for r in results:
-        parts = [(r["variant"], "metrics")]
-        if r["variant"] == FULL_MODEL:
-            parts += [("box-only", "box_only"), ("box-only (zero code)", "box_only_zero")]
-        for name, part in parts:
-            if GT_PER_OBJECT in r[part]:
-                rows.setdefault(name, []).append(r[part][GT_PER_OBJECT])
     out: dict[str, dict[str, dict[str, Any]]] = {}
-    for name in ("box-only", "box-only (zero code)", *ORDER):
-        if name not in rows:
+    for name, metrics in _table_rows(results).items():
+        seeds = [m[GT_PER_OBJECT] for m in metrics if GT_PER_OBJECT in m]
+        if not seeds:
             continue
-        objects = sorted({o for seed in rows[name] for o in seed})
-        out[name] = {o: {"rot": _stats([s[o]["median_rotation_error_deg"] if o in s else None for s in rows[name]]),
-                         "sym": _stats([s[o]["median_rotation_error_sym_deg"] if o in s else None for s in rows[name]]),
-                         "symmetric": any(s[o]["symmetric"] for s in rows[name] if o in s)} for o in objects}
+        objects = sorted({o for seed in seeds for o in seed})
+        out[name] = {o: {"rot": _stats([s[o]["median_rotation_error_deg"] if o in s else None for s in seeds]),
+                         "sym": _stats([s[o]["median_rotation_error_sym_deg"] if o in s else None for s in seeds]),
+                         "symmetric": any(s[o]["symmetric"] for s in seeds if o in s)} for o in objects}
     return out
 
 
