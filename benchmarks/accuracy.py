@@ -184,6 +184,39 @@ BUDGETS: dict[str, dict[str, Any]] = {
                       checkpoint_every=250),
 }
 
+
+def _continued(runs_of: str, note: str, stage: dict[str, Any]) -> dict[str, Any]:
+    """A budget whose one ``stage`` continues each variant's finished run of budget ``runs_of``
+    (its data, seed and model; the stage's init is that run's last checkpoint)."""
+    prior = BUDGETS[runs_of]
+    return {**{k: prior[k] for k in ("train_images", "test_images", "image_size", "base")}, "note": note,
+            "continues_runs": runs_of, "stages": [stage]}
+
+
+def _more(name: str, trainable: str, iterations: int = 900, eval_every: int = 300, **extra: Any) -> dict[str, Any]:
+    """A continuing stage: ``iterations`` at AdamW's 2e-4 (a fifth of the pose stage's peak), the
+    pose stage's RoIs."""
+    return {"name": name, "trainable": trainable, "iterations": iterations, "optimizer": "adamw", "lr": 2e-4,
+            "warmup_iters": 20, "pose_gt_jitter": 32, "pose_rois_per_image": 128, "val_split": "test",
+            "eval_every": eval_every, **extra}
+
+
+# Each det3x run continued for 900 iterations at a fifth of its pose stage's peak learning rate:
+# with the whole model trainable, so that the pose loss shapes the backbone's features too
+# (finetune), and, the control, with the detector frozen on cached features as before (more: what
+# 900 more pose-only iterations give). Whether the frozen features are what limits rotation.
+BUDGETS.update({
+    "cpu-long-det3x-finetune": _continued("cpu-long-det3x", "each det3x run continued for 900 iterations with the "
+                                          "whole model trainable (the pose loss reaches the backbone)",
+                                          _more("finetune", "all")),
+    "cpu-long-det3x-more": _continued("cpu-long-det3x", "each det3x run continued for 900 iterations on its frozen "
+                                      "detector's cached features (the control of cpu-long-det3x-finetune)",
+                                      _more("more", "pose", feature_cache=1)),
+    "smoke-long-finetune": _continued("smoke-long", "smoke test of continues_runs only: numbers mean nothing",
+                                      _more("finetune", "all", iterations=2, eval_every=0, pose_rois_per_image=16,
+                                            pose_gt_jitter=4)),
+})
+
 #: Headline metrics, in table order: (key, label, digits).
 METRICS = (
     ("auc_add", "ADD AUC", 1), ("auc_adds", "ADD-S AUC", 1), ("add_or_adds_0.1d", "ADD(-S) 0.1d", 1),
@@ -256,6 +289,19 @@ def _stage_configs(suite: str, budget_name: str, seed: int, variant: str, work: 
             raise ValueError(f"budget {budget_name!r} continues {continues!r}'s detector on its data, so their "
                              f"{', '.join(same)} must be the same")
     data = _data_root(work, suite, continues or source, seed)
+    runs_of, init = budget.get("continues_runs"), None
+    if runs_of is not None:
+        same = ("train_images", "test_images", "image_size", "base")
+        if any(BUDGETS[runs_of][k] != budget[k] for k in same):
+            raise ValueError(f"budget {budget_name!r} continues the runs of {runs_of!r}, so their {', '.join(same)} "
+                             "must be the same")
+        prior = _stage_configs(suite, runs_of, seed, variant, work, device)[-1]
+        data, init = Path(prior.data), Path(prior.output) / "checkpoint.pt"
+        if not (_run_dir(work, suite, runs_of, seed, variant) / "result.json").exists():
+            raise FileNotFoundError(f"budget {budget_name!r} continues the runs of budget {runs_of!r}, whose run of "
+                                    f"seed {seed}, variant {variant!r} has not finished (no result.json in "
+                                    f"{_run_dir(work, suite, runs_of, seed, variant)}): run `python benchmarks/"
+                                    f"accuracy.py --budget {runs_of} --seeds {seed} --variants {variant}` first")
     common: dict[str, Any] = {"split": "train", "val_split": None, "seed": seed, "device": device, "progress": False,
                               "workers": 0, **budget["base"]}
     if SUITES[suite]["objects"] == "ycbv":
@@ -267,7 +313,7 @@ def _stage_configs(suite: str, budget_name: str, seed: int, variant: str, work: 
                       synthetic_test_images=budget["test_images"], synthetic_size=[w, h],
                       synthetic_sampler=SUITES[suite]["sampler"])
     run_dir = _run_dir(work, suite, budget_name, seed, variant)
-    configs, init = [], None
+    configs = []
     for i, stage in enumerate(budget["stages"]):
         options = {k: v for k, v in stage.items() if k != "name"}
         values = {**common, **VARIANTS[variant], **options, "output": str(run_dir / stage["name"]),
@@ -447,6 +493,11 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
                           "iterations": res.step, "mean_step_time_s": _finite(res.mean_step_time_s)
                           or _legacy_step_time(Path(prior.output)), "final_losses": res.losses, "shared": True,
                           "curve": []})
+    runs_of = BUDGETS[budget].get("continues_runs")
+    if runs_of is not None:  # the continued run's stages count too
+        prior = json.loads((_run_dir(work, suite, runs_of, seed, variant) / "result.json").read_text())
+        stages[:0] = [{**s, "name": s["name"] if " of " in s["name"] else f"{s['name']} of {runs_of}"}
+                      for s in prior["stages"]]
     train_seconds = sum((s["mean_step_time_s"] or 0.0) * s["iterations"] for s in stages)
     model, objects, data, dev = _trained(configs[-1], device)
     learned = _evaluate(model, data.val, objects, dev)
@@ -726,6 +777,10 @@ def _markdown(doc: dict[str, Any]) -> str:
         lines += ["", f"The `{budget['stages'][0]['name']}` stage starts from budget "
                   f"`{budget['detector_continues']}`'s trained detector (same data and seed) and its schedule "
                   "restarts (warm-up, then cosine); the training time includes that detector's iterations."]
+    if budget.get("continues_runs"):
+        lines += ["", f"Each variant's run continues from its finished run of budget `{budget['continues_runs']}` "
+                  "(same data, seed and model; that run's last checkpoint), and the stage's schedule starts afresh "
+                  "(warm-up, then cosine); the training time includes the continued run's stages."]
     lines += ["", "Variant overrides: " + "; ".join(f"`{k}`: `{json.dumps(v)}`" for k, v in doc["variants"].items()),
               "", "## Runs", "", "| seed | variant | ADD AUC | ADD-S AUC | median rot. (deg) | train (min) |",
               "| ---: | --- | ---: | ---: | ---: | ---: |"]
