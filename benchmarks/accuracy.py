@@ -31,6 +31,9 @@ background, across sessions) and only continues. After every run the results fil
 from all finished runs, marked partial until the plan is complete. Besides the test metrics each
 learned run reports its median rotation error on ground-truth boxes of training images (as many as
 the test split has), to tell under- from overfitting; a finished run without it gets it on resume.
+A ``continues_runs`` budget trains each variant's finished run of another budget further (from its
+last checkpoint, on its data): ``cpu-long-det3x-finetune`` with the whole model trainable, so the
+pose loss reaches the backbone, and ``cpu-long-det3x-more``, its control, on the frozen features.
 
 Usage::
 

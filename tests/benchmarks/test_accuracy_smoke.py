@@ -244,6 +244,48 @@ def test_shared_detector_budget_trains_one_detector_and_pose_branches_on_cached_
     assert run["metrics"]["train_minutes"] == pytest.approx(minutes)
     assert "starts from budget `smoke-long`'s trained detector" in (tmp_path / "out" / "accuracy_smoke.md").read_text()
 
+    # A continues_runs budget trains each variant's finished smoke-long run further, from its last
+    # checkpoint on its data, with the whole model trainable, and counts the continued stages too.
+    cmd = [sys.executable, str(SCRIPT), "--budget", "smoke-long-finetune", "--variants", "roi", "--seeds", "0",
+           "--work", str(tmp_path / "work"), "--output", str(tmp_path / "out")]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    ft_dir = tmp_path / "work" / "tabletop" / "smoke-long-finetune" / "seed0"
+    assert sorted(p.name for p in ft_dir.iterdir()) == ["roi"]
+    ck = load_checkpoint(ft_dir / "roi" / "finetune" / "checkpoint.pt")
+    assert ck["config"]["init"] == str(seed_dir / "roi" / "pose" / "checkpoint.pt")
+    assert ck["config"]["data"] == str(tmp_path / "work" / "tabletop" / "smoke-long" / "data_seed0")
+    assert ck["config"]["trainable"] == "all" and ck["config"]["feature_cache"] == 0 and ck["step"] == 2
+    start = load_checkpoint(seed_dir / "roi" / "pose" / "checkpoint.pt")["model"]
+    moved = [k for k, v in ck["model"].items()
+             if torch.is_tensor(v) and v.is_floating_point() and not torch.equal(v, start[k])]
+    assert any(k.startswith("backbone.") for k in moved) and any(k.startswith("roi_heads.pose_") for k in moved)
+    run = json.loads((tmp_path / "out" / "accuracy_smoke.json").read_text())["runs"][0]
+    assert [s["name"] for s in run["stages"]] == ["shared_detector of smoke-long", "pose of smoke-long", "finetune"]
+    minutes = sum(s["mean_step_time_s"] * s["iterations"] for s in run["stages"]) / 60
+    assert run["metrics"]["train_minutes"] == pytest.approx(minutes)
+    report = (tmp_path / "out" / "accuracy_smoke.md").read_text()
+    assert "continues from its finished run of budget `smoke-long`" in report
+
+
+def test_a_budget_continuing_runs_needs_them_finished_and_the_same_data_and_model(tmp_path, monkeypatch):
+    acc = _load_module()
+    # smoke-long's run is planned but not finished: its stages can be configured, this one not.
+    acc._stage_configs("tabletop", "smoke-long", 0, "roi", tmp_path, "cpu")
+    with pytest.raises(FileNotFoundError, match=r"budget 'smoke-long-finetune' continues the runs of budget "
+                                                r"'smoke-long', whose run of seed 0, variant 'roi' has not finished"
+                                                r".*--budget smoke-long --seeds 0 --variants roi` first"):
+        acc._stage_configs("tabletop", "smoke-long-finetune", 0, "roi", tmp_path, "cpu")
+    base = {**acc.BUDGETS["smoke-long-finetune"]["base"], "batch_size": 1}
+    monkeypatch.setitem(acc.BUDGETS, "smoke-long-finetune", {**acc.BUDGETS["smoke-long-finetune"], "base": base})
+    with pytest.raises(ValueError, match="train_images, test_images, image_size, base must be the same"):
+        acc._stage_configs("tabletop", "smoke-long-finetune", 0, "roi", tmp_path, "cpu")
+    # The det3x pair: one stage each, the same but for what trains and the feature cache.
+    ft, more = (acc.BUDGETS[f"cpu-long-det3x-{b}"]["stages"] for b in ("finetune", "more"))
+    assert len(ft) == len(more) == 1 and ft[0]["trainable"] == "all" and more[0]["trainable"] == "pose"
+    assert {k: v for k, v in ft[0].items() if k not in ("name", "trainable")} == {
+        k: v for k, v in more[0].items() if k not in ("name", "trainable", "feature_cache")}
+
 
 def test_a_continuing_budget_needs_the_continued_detector_and_the_same_data(tmp_path, monkeypatch):
     acc = _load_module()
