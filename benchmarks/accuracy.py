@@ -188,15 +188,19 @@ BUDGETS: dict[str, dict[str, Any]] = {
 }
 
 
+#: What a ``continues_runs`` budget shares with the budget whose runs it continues: data and model.
+CONTINUED_RUN_KEYS = ("train_images", "test_images", "image_size", "base")
+
+
 def _continued(runs_of: str, note: str, stage: dict[str, Any]) -> dict[str, Any]:
     """A budget whose one ``stage`` continues each variant's finished run of budget ``runs_of``
     (its data, seed and model; the stage's init is that run's last checkpoint)."""
     prior = BUDGETS[runs_of]
-    return {**{k: prior[k] for k in ("train_images", "test_images", "image_size", "base")}, "note": note,
-            "continues_runs": runs_of, "stages": [stage]}
+    return {**{k: prior[k] for k in CONTINUED_RUN_KEYS}, "note": note, "continues_runs": runs_of, "stages": [stage]}
 
 
-def _more(name: str, trainable: str, iterations: int = 900, eval_every: int = 300, **extra: Any) -> dict[str, Any]:
+def _continuing_stage(name: str, trainable: str, iterations: int = 900, eval_every: int = 300,
+                      **extra: Any) -> dict[str, Any]:
     """A continuing stage: ``iterations`` at AdamW's 2e-4 (a fifth of the pose stage's peak), the
     pose stage's RoIs."""
     return {"name": name, "trainable": trainable, "iterations": iterations, "optimizer": "adamw", "lr": 2e-4,
@@ -211,13 +215,13 @@ def _more(name: str, trainable: str, iterations: int = 900, eval_every: int = 30
 BUDGETS.update({
     "cpu-long-det3x-finetune": _continued("cpu-long-det3x", "each det3x run continued for 900 iterations with the "
                                           "whole model trainable (the pose loss reaches the backbone)",
-                                          _more("finetune", "all")),
+                                          _continuing_stage("finetune", "all")),
     "cpu-long-det3x-more": _continued("cpu-long-det3x", "each det3x run continued for 900 iterations on its frozen "
                                       "detector's cached features (the control of cpu-long-det3x-finetune)",
-                                      _more("more", "pose", feature_cache=1)),
+                                      _continuing_stage("more", "pose", feature_cache=1)),
     "smoke-long-finetune": _continued("smoke-long", "smoke test of continues_runs only: numbers mean nothing",
-                                      _more("finetune", "all", iterations=2, eval_every=0, pose_rois_per_image=16,
-                                            pose_gt_jitter=4)),
+                                      _continuing_stage("finetune", "all", iterations=2, eval_every=0,
+                                                        pose_rois_per_image=16, pose_gt_jitter=4)),
 })
 
 #: Headline metrics, in table order: (key, label, digits).
@@ -287,24 +291,20 @@ def _stage_configs(suite: str, budget_name: str, seed: int, variant: str, work: 
         raise ValueError(f"budget {budget_name!r} reuses {source!r}'s detector, so its first stage must be the same")
     continues = budget.get("detector_continues")
     if continues is not None:
-        same = ("train_images", "test_images", "image_size")
-        if any(BUDGETS[continues][k] != budget[k] for k in same):
-            raise ValueError(f"budget {budget_name!r} continues {continues!r}'s detector on its data, so their "
-                             f"{', '.join(same)} must be the same")
+        _require_same(budget_name, continues, ("train_images", "test_images", "image_size"),
+                      f"continues {continues!r}'s detector on its data")
     data = _data_root(work, suite, continues or source, seed)
     runs_of, init = budget.get("continues_runs"), None
     if runs_of is not None:
-        same = ("train_images", "test_images", "image_size", "base")
-        if any(BUDGETS[runs_of][k] != budget[k] for k in same):
-            raise ValueError(f"budget {budget_name!r} continues the runs of {runs_of!r}, so their {', '.join(same)} "
-                             "must be the same")
+        _require_same(budget_name, runs_of, CONTINUED_RUN_KEYS, f"continues the runs of {runs_of!r}")
         prior = _stage_configs(suite, runs_of, seed, variant, work, device)[-1]
         data, init = Path(prior.data), Path(prior.output) / "checkpoint.pt"
-        if not (_run_dir(work, suite, runs_of, seed, variant) / "result.json").exists():
+        prior_run = _run_dir(work, suite, runs_of, seed, variant)
+        if not (prior_run / "result.json").exists():
             raise FileNotFoundError(f"budget {budget_name!r} continues the runs of budget {runs_of!r}, whose run of "
                                     f"seed {seed}, variant {variant!r} has not finished (no result.json in "
-                                    f"{_run_dir(work, suite, runs_of, seed, variant)}): run `python benchmarks/"
-                                    f"accuracy.py --budget {runs_of} --seeds {seed} --variants {variant}` first")
+                                    f"{prior_run}): run `python benchmarks/accuracy.py --budget {runs_of} --seeds "
+                                    f"{seed} --variants {variant}` first")
     common: dict[str, Any] = {"split": "train", "val_split": None, "seed": seed, "device": device, "progress": False,
                               "workers": 0, **budget["base"]}
     if SUITES[suite]["objects"] == "ycbv":
@@ -335,6 +335,12 @@ def _stage_configs(suite: str, budget_name: str, seed: int, variant: str, work: 
         configs.append(cfg)
         init = Path(cfg.output) / (DETECTOR_WEIGHTS if i == 0 and budget.get("shared_detector") else "checkpoint.pt")
     return configs
+
+
+def _require_same(budget_name: str, other: str, keys: tuple[str, ...], relation: str) -> None:
+    """Raise ``ValueError`` unless budgets ``budget_name`` and ``other`` agree on ``keys``."""
+    if any(BUDGETS[other][k] != BUDGETS[budget_name][k] for k in keys):
+        raise ValueError(f"budget {budget_name!r} {relation}, so their {', '.join(keys)} must be the same")
 
 
 def _shared_detector_dir(work: Path, suite: str, budget: str, seed: int) -> Path:
