@@ -228,6 +228,7 @@ BUDGETS.update({
 METRICS = (
     ("auc_add", "ADD AUC", 1), ("auc_adds", "ADD-S AUC", 1), ("add_or_adds_0.1d", "ADD(-S) 0.1d", 1),
     ("5cm5deg", "5cm5deg", 1), ("median_rotation_error_deg", "median rot. (deg)", 1),
+    ("median_rotation_error_sym_deg", "median rot., symmetry-aware (deg)", 1),
     ("median_translation_error_m", "median trans. (cm)", 1), ("gt_median_rotation_error_deg", "GT-box rot. (deg)", 1),
     ("gt_median_rotation_error_sym_deg", "GT-box rot., symmetry-aware (deg)", 1),
     ("train_gt_median_rotation_error_deg", "GT-box rot., train images (deg)", 1),
@@ -238,6 +239,8 @@ CURVE_THRESHOLDS = np.linspace(0.0, 0.1, 101)
 TRAIN_FIT = "train_gt_median_rotation_error_deg"
 #: The ground-truth-box errors on the test split (``_gt_errors``), also added to older results on resume.
 GT_SYM, GT_PER_OBJECT = "gt_median_rotation_error_sym_deg", "gt_per_object"
+#: The symmetry-aware median on detections (``PoseEvaluator``), added to older results on resume.
+DET_SYM = "median_rotation_error_sym_deg"
 
 
 # ----------------------------------------------------------------------------------------- plan
@@ -467,16 +470,19 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
     if result_path.exists():
         result = json.loads(result_path.read_text())
         missing_fit, missing_gt = TRAIN_FIT not in result["metrics"], GT_SYM not in result["metrics"]
-        if missing_fit or missing_gt:  # a run from before these diagnostics: add them
+        missing_det = DET_SYM not in result["metrics"]
+        if missing_fit or missing_gt or missing_det:  # a run from before these diagnostics: add them
             model, objects, data, dev = _trained(configs[-1], device)
             if missing_fit:
                 result["metrics"][TRAIN_FIT] = _train_fit(model, data, dev)
-            if missing_gt:
-                codes = result["constant_codes"]
-                rot = torch.tensor(codes["rot"], dtype=torch.float64)
-                trans = torch.tensor(codes["trans"], dtype=torch.float64)
-                for part, m in (("metrics", model), *_floor_models(model, rot, trans)):
+            codes = result["constant_codes"]
+            rot = torch.tensor(codes["rot"], dtype=torch.float64)
+            trans = torch.tensor(codes["trans"], dtype=torch.float64)
+            for part, m in (("metrics", model), *_floor_models(model, rot, trans)):
+                if missing_gt:
                     result[part].update(_gt_errors(m, data, dev))
+                if missing_det:  # the same detections again: only the new metric is taken
+                    result[part][DET_SYM] = _evaluate(m, data.val, objects, dev)[DET_SYM]
             _write_json(result_path, result)
         return result
     t0 = time.perf_counter()
@@ -643,10 +649,13 @@ def target_checks(table: dict[str, dict[str, Any]]) -> list[str]:
         return table.get(v, {}).get(k, {}).get("mean")
 
     full = "roi_nl"
-    rot = mean(full, "median_rotation_error_deg")
+    rot, rot_sym = mean(full, "median_rotation_error_deg"), mean(full, DET_SYM)
     if rot is not None:
         lines.append(f"- full model median rotation error <= 10 deg: {rot:.1f} deg — "
-                     + ("met" if rot <= 10 else f"missed by {rot - 10:.1f} deg"))
+                     + ("met" if rot <= 10 else f"missed by {rot - 10:.1f} deg")
+                     + (f" (symmetry-aware, the symmetric object's turns about its axis not counted: {rot_sym:.1f} "
+                        "deg, " + ("met" if rot_sym <= 10 else f"missed by {rot_sym - 10:.1f} deg") + ")"
+                        if rot_sym is not None else ""))
     add, floor = mean(full, "auc_add"), mean("box-only", "auc_add")
     if add is not None and floor is not None:
         lines.append(f"- ADD AUC >= box-only + 30: {add:.1f} vs {floor:.1f} + 30 — "
@@ -759,7 +768,9 @@ def _markdown(doc: dict[str, Any]) -> str:
         "## Results", "",
         "Mean ± sample standard deviation over seeds (no ± with one seed). AUCs up to 10 cm (YCB-Video), "
         "ADD-S for the symmetric object in ADD(-S); detections at score >= 0.5, IoU >= 0.5. "
-        "`box-only` is the fitted constant code on the full model's detections.", "",
+        "`box-only` is the fitted constant code on the full model's detections. Symmetry-aware rotation errors "
+        "are the smallest over the object's symmetry transforms (`rotation_error` with `symmetries`): a turn of "
+        "the symmetric object about its axis counts as none.", "",
         "| variant | seeds | " + " | ".join(label for _, label, _ in METRICS) + " |",
         "| --- | ---: | " + " | ".join("---:" for _ in METRICS) + " |",
     ]

@@ -55,6 +55,9 @@ def test_smoke_run_writes_every_number(smoke):
                 assert isinstance(m[key], float) and math.isfinite(m[key]), (part, key, m[key])
             assert 0 <= m["auc_adds"] <= 100 and len(m["curves"]["adds"]) == 101
             assert m["gt_median_rotation_error_sym_deg"] <= m["gt_median_rotation_error_deg"] + 1e-9
+            # on detections: None (not inf) when most instances are missed, else never above the plain one
+            plain, sym = m.get("median_rotation_error_deg"), m["median_rotation_error_sym_deg"]
+            assert (sym is None) == (plain is None) and (sym is None or sym <= plain + 1e-9), (part, plain, sym)
             assert m["gt_per_object"] and all(v["num_instances"] > 0 for v in m["gt_per_object"].values())
         assert [s["name"] for s in run["stages"]] == ["detector", "pose"]
         assert run["metrics"]["train_minutes"] > 0
@@ -87,7 +90,7 @@ def test_second_invocation_resumes(smoke):
     old = json.loads(result.read_text())
     old["metrics"].pop("train_gt_median_rotation_error_deg")
     for part in ("metrics", "box_only", "box_only_zero"):
-        for key in ("gt_median_rotation_error_sym_deg", "gt_per_object"):
+        for key in ("gt_median_rotation_error_sym_deg", "gt_per_object", "median_rotation_error_sym_deg"):
             old[part].pop(key)
     result.write_text(json.dumps(old))
     proc = _run(tmp)
@@ -95,7 +98,8 @@ def test_second_invocation_resumes(smoke):
     back = json.loads(result.read_text())
     for part in ("metrics", "box_only", "box_only_zero"):
         assert back[part].keys() == full[part].keys()
-        for key in ("train_gt_median_rotation_error_deg", "gt_median_rotation_error_sym_deg"):
+        for key in ("train_gt_median_rotation_error_deg", "gt_median_rotation_error_sym_deg",
+                    "median_rotation_error_sym_deg"):
             assert back[part].get(key) == pytest.approx(full[part].get(key)), (part, key)
         assert back[part]["gt_per_object"].keys() == full[part]["gt_per_object"].keys()
         for name, errors in full[part]["gt_per_object"].items():
@@ -150,7 +154,10 @@ def test_target_checks_say_met_or_missed_by_how_much():
         "direct": {"auc_add": _row(47.0, 2.5, 2)},
     }
     lines = acc.target_checks(table)
-    assert "12.5 deg — missed by 2.5 deg" in lines[0]
+    assert "12.5 deg — missed by 2.5 deg" in lines[0] and "symmetry-aware" not in lines[0]
+    table["roi_nl"][acc.DET_SYM] = _row(9.5, 1.0, 2)
+    assert "12.5 deg — missed by 2.5 deg (symmetry-aware" in acc.target_checks(table)[0]
+    assert "9.5 deg, met)" in acc.target_checks(table)[0]
     assert "55.0 vs 20.0 + 30 — met" in lines[1]
     assert "86.0 — met" in lines[2]
     assert "+3.0 points, spread 2.5 — met" in lines[3]

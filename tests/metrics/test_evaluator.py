@@ -143,6 +143,9 @@ class TestPerfectAndPerturbed:
         assert row["add_0.1d"] == 0.0  # ADD is the 30 degree chord, 1.6 cm > 0.1 d
         assert row["add_or_adds_0.1d"] == 100.0
         assert row["bop_ar_mssd"] == pytest.approx(100.0)
+        assert row["median_rotation_error_deg"] == pytest.approx(30.0, abs=1e-5)
+        # a 10 deg step of the can; the float32 symmetries resolve angles near 0 to ~0.03 deg (arccos)
+        assert row["median_rotation_error_sym_deg"] == pytest.approx(0.0, abs=0.05)
 
     def test_instance_errors_equal_the_public_functions(self, objects):
         # The evaluator's one-pass kernel must agree with add, adds, projection_error, mssd, mspd.
@@ -172,6 +175,9 @@ class TestPerfectAndPerturbed:
             assert inst["mssd"][j] == pytest.approx(mssd(*args, syms).item(), rel=1e-9)
             assert inst["mspd"][j] == pytest.approx(mspd(*args, K, syms).item(), rel=1e-9)
             assert inst["rotation_deg"][j] == pytest.approx(rotation_error(args[0], args[2]).item(), rel=1e-9)
+            sym = rotation_error(args[0], args[2], syms).item()
+            assert inst["rotation_sym_deg"][j] == pytest.approx(sym, rel=1e-9)
+            assert (inst["rotation_sym_deg"][j] < inst["rotation_deg"][j]) == (S > 1 and sym < inst["rotation_deg"][j])
 
 
 class TestMatching:

@@ -305,6 +305,69 @@ class TestRotationError:
         np.testing.assert_allclose(rotation_error(Ra, Rb).numpy(), np.degrees(rel.magnitude()), atol=1e-6)
 
 
+    @staticmethod
+    def _symmetries(n_sym: int, seed: int, rows: int | None = None) -> torch.Tensor:
+        # Arbitrary rotations (with translations, which must not matter) beside the identity.
+        shape = (n_sym - 1,) if rows is None else (rows, n_sym - 1)
+        rng = np.random.default_rng(seed)
+        S = np.tile(np.eye(4), (*shape, 1, 1))
+        S[..., :3, :3] = Rotation.random(int(np.prod(shape)), random_state=seed).as_matrix().reshape(*shape, 3, 3)
+        S[..., :3, 3] = rng.normal(size=(*shape, 3))
+        eye = np.broadcast_to(np.eye(4), (*shape[:-1], 1, 4, 4))
+        return torch.from_numpy(np.concatenate([eye, S], axis=-3))
+
+    def test_with_symmetries_against_scipy(self):
+        # The reference: scipy's angle of R_est (R_gt S_R)^T for every S, the smallest, in a loop.
+        Re, _ = random_poses(7, 21)
+        Rg, _ = random_poses(7, 22)
+        syms = self._symmetries(5, 23)
+        ref = [
+            min(
+                np.degrees((Rotation.from_matrix(Re[i].numpy()) * Rotation.from_matrix(Rg[i].numpy() @ S[:3, :3].numpy())
+                            .inv()).magnitude())
+                for S in syms
+            )
+            for i in range(7)
+        ]
+        np.testing.assert_allclose(rotation_error(Re, Rg, syms).numpy(), ref, atol=1e-6)
+
+    def test_per_instance_symmetries(self):
+        Re, _ = random_poses(4, 24)
+        Rg, _ = random_poses(4, 25)
+        syms = self._symmetries(3, 26, rows=4)
+        e = rotation_error(Re, Rg, syms)
+        for i in range(4):
+            torch.testing.assert_close(e[i : i + 1], rotation_error(Re[i : i + 1], Rg[i : i + 1], syms[i]))
+
+    def test_identity_only_is_the_plain_angle_and_never_exceeded(self):
+        Re, _ = random_poses(6, 27)
+        Rg, _ = random_poses(6, 28)
+        plain = rotation_error(Re, Rg)
+        torch.testing.assert_close(rotation_error(Re, Rg, torch.eye(4, dtype=torch.float64)[None]), plain)
+        assert bool((rotation_error(Re, Rg, self._symmetries(8, 29)) <= plain + 1e-9).all())
+
+    @pytest.mark.parametrize("deg", [0.0, 20.0, 45.0, 137.0])
+    def test_turn_about_a_sampled_continuous_symmetry(self, deg):
+        # A can sampled in 36 steps of 10 degrees about z: a turn about z leaves its distance to the
+        # nearest step, whatever the ground truth; about x it stays (no symmetry there).
+        turns = torch.eye(4, dtype=torch.float64).repeat(36, 1, 1)
+        turns[:, :3, :3] = torch.from_numpy(Rotation.from_euler("z", np.arange(36)[:, None] * 10.0, degrees=True).as_matrix())
+        Rg, _ = random_poses(3, 30)
+        e = rotation_error(Rg @ rot_z(deg), Rg, turns)
+        np.testing.assert_allclose(e.numpy(), min(deg % 10.0, 10.0 - deg % 10.0), atol=1e-5)
+        Rx = torch.from_numpy(Rotation.from_euler("x", deg, degrees=True).as_matrix())
+        np.testing.assert_allclose(rotation_error(Rg @ Rx, Rg, turns).numpy(), deg, atol=1e-5)
+
+    def test_keeps_float32_and_checks_symmetries(self):
+        Re, _ = random_poses(2, 31)
+        e = rotation_error(Re.float(), Re.float(), torch.eye(4)[None])
+        assert e.dtype == torch.float32
+        with pytest.raises(ValueError, match=r"symmetries must have shape \(S, 4, 4\) or \(N, S, 4, 4\)"):
+            rotation_error(Re, Re, torch.eye(3, dtype=torch.float64))
+        with pytest.raises(ValueError, match="symmetries must have N = 2 rows"):
+            rotation_error(Re, Re, torch.eye(4, dtype=torch.float64).expand(3, 1, 4, 4))
+
+
 class TestTranslationError:
     def test_three_four_five(self):
         e = translation_error(torch.tensor([[3.0, 4.0, 10.0]]), torch.tensor([[0.0, 0.0, 10.0]]))

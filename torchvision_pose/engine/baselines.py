@@ -120,14 +120,13 @@ def pose_errors_on_gt_boxes(model: torch.nn.Module, dataset: Any, device: torch.
     """Median rotation (degrees) and translation (metres) errors of the pose branch on the
     ground-truth boxes of ``dataset``: pose quality apart from detection.
 
-    Besides the plain geodesic rotation error, ``median_rotation_error_sym_deg`` takes, for an
-    object with symmetries (``model.objects.symmetries``), the smallest error over the ground truth
-    composed with each of its symmetry transforms: a rotation the object's shape cannot tell apart
-    counts as none (with a continuous symmetry sampled in ``S`` steps, up to ``180 / S`` degrees
-    about its axis remain). ``per_class`` has, per object name, both medians, the instance count
+    Besides the plain rotation error, ``median_rotation_error_sym_deg`` takes, for an object with
+    symmetries (``model.objects.symmetries``), the smallest error over them
+    (:func:`~torchvision_pose.metrics.rotation_error` with ``symmetries``, as
+    :class:`~torchvision_pose.metrics.PoseEvaluator`'s ``rotation_sym_deg``). ``per_class`` has, per object name, both medians, the instance count
     and whether the object has symmetries.
     """
-    from torchvision_pose.ops import rotation_angle
+    from torchvision_pose.metrics import rotation_error
 
     model.eval()
     objects = model.objects
@@ -143,15 +142,14 @@ def pose_errors_on_gt_boxes(model: torch.nn.Module, dataset: Any, device: torch.
         trans.append((out["translations"].cpu().double() - target["translations"].double()).norm(dim=-1))
         labels.append(target["labels"].cpu())
     Rp, Rg, t, lab = torch.cat(R_pred), torch.cat(R_gt), torch.cat(trans), torch.cat(labels)
-    r = torch.rad2deg(rotation_angle(Rp, Rg))
+    r = rotation_error(Rp, Rg)
     r_sym = r.clone()
     per_class = {}
     for k in lab.unique().tolist():
         sel = lab == k
         num_sym = int(objects.num_symmetries[k - 1])
-        if num_sym > 1:  # the ground truth composed with each symmetry, (n, S, 3, 3); the nearest counts
-            R_sym = Rg[sel, None] @ objects.symmetries[k - 1, :num_sym, :3, :3].detach().cpu().double()
-            r_sym[sel] = torch.rad2deg(rotation_angle(Rp[sel, None].expand_as(R_sym), R_sym)).min(dim=1).values
+        if num_sym > 1:
+            r_sym[sel] = rotation_error(Rp[sel], Rg[sel], objects.symmetries[k - 1, :num_sym].detach().cpu().double())
         per_class[objects.names[k - 1]] = {"median_rotation_error_deg": float(r[sel].median()),
                                            "median_rotation_error_sym_deg": float(r_sym[sel].median()),
                                            "num_instances": int(sel.sum()), "symmetric": num_sym > 1}

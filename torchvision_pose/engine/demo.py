@@ -176,7 +176,7 @@ def _draw_overlays(model: torch.nn.Module, dataset: Any, objects: Any, out: Path
 
 
 _BASELINE_KEYS = ("auc_add", "auc_adds", "add_or_adds_0.1d", "5cm5deg", "median_rotation_error_deg",
-                  "median_translation_error_m")
+                  "median_rotation_error_sym_deg", "median_translation_error_m")
 
 
 def _comparison_lines(result: dict[str, Any], baselines: dict[str, dict[str, Any]],

@@ -53,11 +53,14 @@ METRIC_NAMES: dict[str, str] = {
     "bop_ar_vsd": "BOP average recall of VSD (only with a depth renderer), %; overall pools all instances",
     "bop_ar": "mean of the three BOP average recalls (only with a depth renderer), %",
     "median_rotation_error_deg": "median rotation error, degrees (inf when most instances are missed)",
+    "median_rotation_error_sym_deg": "median rotation error, the smallest over the object's symmetries, degrees",
     "median_translation_error_m": "median translation error, metres (inf when most instances are missed)",
 }
 
 # The per-instance errors a ground-truth instance carries; missed instances hold inf.
-_INSTANCE_ERRORS = ("add", "adds", "add_or_adds", "rotation_deg", "translation_m", "projection_px", "mssd", "mspd")
+_INSTANCE_ERRORS = (
+    "add", "adds", "add_or_adds", "rotation_deg", "rotation_sym_deg", "translation_m", "projection_px", "mssd", "mspd"
+)
 
 
 def _target_value(d: Mapping[str, Any], key: str, where: str) -> Any:
@@ -569,6 +572,7 @@ class PoseEvaluator:
                 "5cm5deg": _auc.rete_accuracy(e["rotation_deg"], e["translation_m"]),
                 "proj_5px": _auc.projection_accuracy(e["projection_px"]),
                 "median_rotation_error_deg": float(np.median(e["rotation_deg"])),
+                "median_rotation_error_sym_deg": float(np.median(e["rotation_sym_deg"])),
                 "median_translation_error_m": float(np.median(e["translation_m"])),
             }
 
@@ -618,7 +622,9 @@ class PoseEvaluator:
 
         Returns:
             ``(M,)`` float64 arrays ``add``, ``adds``, ``add_or_adds``, ``translation_m``, ``mssd``
-            (metres), ``rotation_deg``, ``projection_px``, ``mspd`` (``inf`` where missed), and
+            (metres), ``rotation_deg``, ``rotation_sym_deg`` (the smallest over the object's
+            symmetries, :func:`~torchvision_pose.metrics.rotation_error`), ``projection_px``,
+            ``mspd`` (``inf`` where missed), and
             ``label``, ``diameter``, ``matched`` (bool) and ``image`` (index in :meth:`update` order).
         """
         if self._instances is None or self._result is None:

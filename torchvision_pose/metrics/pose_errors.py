@@ -481,17 +481,25 @@ def add_or_adds(
 # ---------------------------------------------------------------------------- rotation, translation
 
 
-def rotation_error(R_est: Tensor, R_gt: Tensor) -> Tensor:
-    r"""Angle of the relative rotation ``R_est R_gt^T``, in degrees.
+def rotation_error(R_est: Tensor, R_gt: Tensor, symmetries: Tensor | None = None) -> Tensor:
+    r"""Angle of the relative rotation ``R_est R_gt^T``, in degrees; with ``symmetries``, the
+    smallest such angle over the object's symmetries.
 
     ``e = arccos(clip((tr(R_est R_gt^T) - 1) / 2, -1, 1)) * 180 / pi`` (BOP's ``re``, the YCB-Video
     toolbox's ``re``). The clipping absorbs rounding just outside ``[-1, 1]``. Like every ``arccos``
     form it resolves angles near 0 only to about ``1e-6`` degrees in float64 (about 0.03 degrees
     for float32 inputs, which are promoted to float64 first).
 
+    With ``symmetries``, ``e = min_{S in symmetries} re(R_est, R_gt S_R)``: a rotation that the
+    object's shape cannot tell from the ground truth counts as none (as :func:`mssd` treats the
+    surface). Only the rotation part ``S_R`` of each transform is used. A continuous symmetry
+    sampled in ``n`` steps about its axis leaves up to ``180 / n`` degrees about that axis.
+
     Args:
         R_est: ``(N, 3, 3)`` estimated rotations.
         R_gt: ``(N, 3, 3)`` ground-truth rotations.
+        symmetries: ``(S, 4, 4)`` or ``(N, S, 4, 4)`` model-frame symmetry transforms, the identity
+            among them; ``None`` (the default) means the identity only, the plain angle.
 
     Returns:
         ``(N,)`` angles in degrees, in ``[0, 180]``.
@@ -501,18 +509,35 @@ def rotation_error(R_est: Tensor, R_gt: Tensor) -> Tensor:
         >>> Rz = torch.tensor([[[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]])  # 45 deg about z
         >>> rotation_error(Rz, torch.eye(3)[None])
         tensor([45.])
+        >>> quarter_turns = torch.eye(4).repeat(4, 1, 1)  # the symmetries of a square prism about z
+        >>> for k in range(4):
+        ...     quarter_turns[k, :2, :2] = torch.tensor([[0.0, -1.0], [1.0, 0.0]]).matrix_power(k)
+        >>> rotation_error(Rz @ Rz @ Rz, torch.eye(3)[None], quarter_turns).round(decimals=3)  # 135 - 90
+        tensor([45.])
     """
     R_est = check_rotations(R_est, "R_est")
     R_gt = check_rotations(R_gt, "R_gt")
-    _check_rows(R_gt, "R_gt", R_est.shape[0])
+    n = R_est.shape[0]
+    _check_rows(R_gt, "R_gt", n)
     _check_device(R_gt, "R_gt", R_est.device)
-    return _out(_rotation_error(_f64(R_est), _f64(R_gt)), R_est)
+    if symmetries is None:
+        return _out(_rotation_error(_f64(R_est), _f64(R_gt)), R_est)
+    symmetries = _f64(_check_symmetries(symmetries, n, R_est.device))
+    return _out(_rotation_error_sym(_f64(R_est), _f64(R_gt), symmetries), R_est)
 
 
 def _rotation_error(R_est: Tensor, R_gt: Tensor) -> Tensor:
     # tr(A B^T) is the sum of the elementwise product.
     cos = 0.5 * ((R_est * R_gt).sum(dim=(-1, -2)) - 1.0)
     return torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0)))
+
+
+def _rotation_error_sym(R_est: Tensor, R_gt: Tensor, symmetries: Tensor) -> Tensor:
+    # The ground truth composed with every symmetry, (N, S, 3, 3); the nearest one counts. The
+    # arccos is monotone, so the largest cosine gives the smallest angle.
+    R_sym = R_gt.unsqueeze(1) @ symmetries[..., :3, :3]
+    cos = 0.5 * ((R_est.unsqueeze(1) * R_sym).sum(dim=(-1, -2)) - 1.0)
+    return torch.rad2deg(torch.arccos(cos.amax(dim=1).clamp(-1.0, 1.0)))
 
 
 def translation_error(t_est: Tensor, t_gt: Tensor) -> Tensor:
@@ -788,6 +813,7 @@ def _evaluation_errors(
     out["mspd"] = _infinite_where_undefined(out["mspd"])
     out["mssd"] = _mssd(R_est, t_est, R_gt, t_gt, points, symmetries)
     out["rotation_deg"] = _rotation_error(R_est, R_gt)
+    out["rotation_sym_deg"] = _rotation_error_sym(R_est, R_gt, symmetries)
     out["translation_m"] = (t_est - t_gt).norm(dim=-1)
     return out
 
