@@ -339,6 +339,17 @@ class TestRotationError:
         for i in range(4):
             torch.testing.assert_close(e[i : i + 1], rotation_error(Re[i : i + 1], Rg[i : i + 1], syms[i]))
 
+    @pytest.mark.parametrize("per_instance", [False, True])
+    def test_chunked_equals_one_chunk(self, monkeypatch, per_instance):
+        import torchvision_pose.metrics.pose_errors as pe
+
+        Re, _ = random_poses(9, 32)
+        Rg, _ = random_poses(9, 33)
+        syms = self._symmetries(4, 34, rows=9 if per_instance else None)
+        whole = rotation_error(Re, Rg, syms)
+        monkeypatch.setattr(pe, "_CHUNK_ELEMENTS", 4 * 9 * 2)  # two rows a chunk, the last one alone
+        torch.testing.assert_close(rotation_error(Re, Rg, syms), whole, rtol=0, atol=0)
+
     def test_identity_only_is_the_plain_angle_and_never_exceeded(self):
         Re, _ = random_poses(6, 27)
         Rg, _ = random_poses(6, 28)

@@ -533,11 +533,17 @@ def _rotation_error(R_est: Tensor, R_gt: Tensor) -> Tensor:
 
 
 def _rotation_error_sym(R_est: Tensor, R_gt: Tensor, symmetries: Tensor) -> Tensor:
-    # The ground truth composed with every symmetry, (N, S, 3, 3); the nearest one counts. The
-    # arccos is monotone, so the largest cosine gives the smallest angle.
-    R_sym = R_gt.unsqueeze(1) @ symmetries[..., :3, :3]
-    cos = 0.5 * ((R_est.unsqueeze(1) * R_sym).sum(dim=(-1, -2)) - 1.0)
-    return torch.rad2deg(torch.arccos(cos.amax(dim=1).clamp(-1.0, 1.0)))
+    # The ground truth composed with every symmetry, (c, S, 3, 3) per chunk; the nearest one counts.
+    # The arccos is monotone, so the largest cosine gives the smallest angle.
+    n = R_est.shape[0]
+    cos = torch.empty(n, dtype=torch.float64, device=R_est.device)
+    step = _chunk_rows(n, symmetries.shape[-3] * 9)
+    for lo in range(0, n, step):
+        hi = min(n, lo + step)
+        S = symmetries if symmetries.dim() == 3 else symmetries[lo:hi]
+        R_sym = R_gt[lo:hi].unsqueeze(1) @ S[..., :3, :3]
+        cos[lo:hi] = 0.5 * ((R_est[lo:hi].unsqueeze(1) * R_sym).sum(dim=(-1, -2)) - 1.0).amax(dim=1)
+    return torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0)))
 
 
 def translation_error(t_est: Tensor, t_gt: Tensor) -> Tensor:
