@@ -123,8 +123,8 @@ def pose_errors_on_gt_boxes(model: torch.nn.Module, dataset: Any, device: torch.
     Besides the plain rotation error, ``median_rotation_error_sym_deg`` takes, for an object with
     symmetries (``model.objects.symmetries``), the smallest error over them
     (:func:`~torchvision_pose.metrics.rotation_error` with ``symmetries``, as
-    :class:`~torchvision_pose.metrics.PoseEvaluator`'s ``rotation_sym_deg``). ``per_class`` has, per object name, both medians, the instance count
-    and whether the object has symmetries.
+    :class:`~torchvision_pose.metrics.PoseEvaluator`'s ``rotation_sym_deg``). ``per_class`` has,
+    per object name, both medians, the instance count and whether the object has symmetries.
     """
     from torchvision_pose.metrics import rotation_error
 
