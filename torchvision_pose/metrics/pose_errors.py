@@ -526,24 +526,30 @@ def rotation_error(R_est: Tensor, R_gt: Tensor, symmetries: Tensor | None = None
     return _out(_rotation_error_sym(_f64(R_est), _f64(R_gt), symmetries), R_est)
 
 
-def _rotation_error(R_est: Tensor, R_gt: Tensor) -> Tensor:
-    # tr(A B^T) is the sum of the elementwise product.
-    cos = 0.5 * ((R_est * R_gt).sum(dim=(-1, -2)) - 1.0)
+def _cos_of_relative(R_a: Tensor, R_b: Tensor) -> Tensor:
+    # cos of the angle of R_a R_b^T; tr(A B^T) is the sum of the elementwise product.
+    return 0.5 * ((R_a * R_b).sum(dim=(-1, -2)) - 1.0)
+
+
+def _degrees_of_cos(cos: Tensor) -> Tensor:
     return torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0)))
 
 
+def _rotation_error(R_est: Tensor, R_gt: Tensor) -> Tensor:
+    return _degrees_of_cos(_cos_of_relative(R_est, R_gt))
+
+
 def _rotation_error_sym(R_est: Tensor, R_gt: Tensor, symmetries: Tensor) -> Tensor:
-    # The ground truth composed with every symmetry, (c, S, 3, 3) per chunk; the nearest one counts.
-    # The arccos is monotone, so the largest cosine gives the smallest angle.
+    # The ground truth composed with every symmetry, per chunk; the nearest one counts. The arccos
+    # is monotone, so the largest cosine gives the smallest angle.
     n = R_est.shape[0]
     cos = torch.empty(n, dtype=torch.float64, device=R_est.device)
     step = _chunk_rows(n, symmetries.shape[-3] * 9)
     for lo in range(0, n, step):
         hi = min(n, lo + step)
-        S = symmetries if symmetries.dim() == 3 else symmetries[lo:hi]
-        R_sym = R_gt[lo:hi].unsqueeze(1) @ S[..., :3, :3]
-        cos[lo:hi] = 0.5 * ((R_est[lo:hi].unsqueeze(1) * R_sym).sum(dim=(-1, -2)) - 1.0).amax(dim=1)
-    return torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0)))
+        R_sym = _symmetric_rotations(R_gt, symmetries, lo, hi)
+        cos[lo:hi] = _cos_of_relative(R_est[lo:hi].unsqueeze(1), R_sym).amax(dim=1)
+    return _degrees_of_cos(cos)
 
 
 def translation_error(t_est: Tensor, t_gt: Tensor) -> Tensor:
@@ -617,12 +623,21 @@ def _projection_error(R_est: Tensor, t_est: Tensor, R_gt: Tensor, t_gt: Tensor, 
 # ------------------------------------------------------------------------ BOP's symmetry-aware errors
 
 
+def _symmetries_of(symmetries: Tensor, lo: int, hi: int) -> Tensor:
+    # Rows lo:hi of per-instance symmetries (N, S, 4, 4); shared ones (S, 4, 4) as they are.
+    return symmetries if symmetries.dim() == 3 else symmetries[lo:hi]
+
+
+def _symmetric_rotations(R_gt: Tensor, symmetries: Tensor, lo: int, hi: int) -> Tensor:
+    # Ground-truth rotations composed with each symmetry, R_gt S_R, (c, S, 3, 3).
+    return R_gt[lo:hi].unsqueeze(1) @ _symmetries_of(symmetries, lo, hi)[..., :3, :3]
+
+
 def _symmetric_gt(R_gt: Tensor, t_gt: Tensor, symmetries: Tensor, lo: int, hi: int) -> tuple[Tensor, Tensor]:
     # Ground-truth poses composed with each symmetry: R_gt S_R and R_gt S_t + t_gt, (c, S, ...).
-    S = symmetries if symmetries.dim() == 3 else symmetries[lo:hi]
-    Rg, tg = R_gt[lo:hi].unsqueeze(1), t_gt[lo:hi].unsqueeze(1)
-    R_sym = Rg @ S[..., :3, :3]
-    t_sym = (Rg @ S[..., :3, 3:]).squeeze(-1) + tg
+    S = _symmetries_of(symmetries, lo, hi)
+    R_sym = _symmetric_rotations(R_gt, symmetries, lo, hi)
+    t_sym = (R_gt[lo:hi].unsqueeze(1) @ S[..., :3, 3:]).squeeze(-1) + t_gt[lo:hi].unsqueeze(1)
     return R_sym, t_sym
 
 
