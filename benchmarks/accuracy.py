@@ -475,14 +475,15 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
             model, objects, data, dev = _trained(configs[-1], device)
             if missing_fit:
                 result["metrics"][TRAIN_FIT] = _train_fit(model, data, dev)
-            codes = result["constant_codes"]
-            rot = torch.tensor(codes["rot"], dtype=torch.float64)
-            trans = torch.tensor(codes["trans"], dtype=torch.float64)
-            for part, m in (("metrics", model), *_floor_models(model, rot, trans)):
-                if missing_gt:
-                    result[part].update(_gt_errors(m, data, dev))
-                if missing_det:  # the same detections again: only the new metric is taken
-                    result[part][DET_SYM] = _evaluate(m, data.val, objects, dev)[DET_SYM]
+            if missing_gt or missing_det:  # the learned model's and its box-only floors' numbers
+                codes = result["constant_codes"]
+                rot = torch.tensor(codes["rot"], dtype=torch.float64)
+                trans = torch.tensor(codes["trans"], dtype=torch.float64)
+                for part, m in (("metrics", model), *_floor_models(model, rot, trans)):
+                    if missing_gt:
+                        result[part].update(_gt_errors(m, data, dev))
+                    if missing_det:  # the same detections again: only the new metric is taken
+                        result[part][DET_SYM] = _evaluate(m, data.val, objects, dev)[DET_SYM]
             _write_json(result_path, result)
         return result
     t0 = time.perf_counter()
@@ -648,14 +649,15 @@ def target_checks(table: dict[str, dict[str, Any]]) -> list[str]:
     def mean(v: str, k: str) -> float | None:
         return table.get(v, {}).get(k, {}).get("mean")
 
+    def within_10_deg(v: float) -> str:
+        return "met" if v <= 10 else f"missed by {v - 10:.1f} deg"
+
     full = "roi_nl"
     rot, rot_sym = mean(full, "median_rotation_error_deg"), mean(full, DET_SYM)
     if rot is not None:
-        lines.append(f"- full model median rotation error <= 10 deg: {rot:.1f} deg — "
-                     + ("met" if rot <= 10 else f"missed by {rot - 10:.1f} deg")
+        lines.append(f"- full model median rotation error <= 10 deg: {rot:.1f} deg — {within_10_deg(rot)}"
                      + (f" (symmetry-aware, the symmetric object's turns about its axis not counted: {rot_sym:.1f} "
-                        "deg, " + ("met" if rot_sym <= 10 else f"missed by {rot_sym - 10:.1f} deg") + ")"
-                        if rot_sym is not None else ""))
+                        f"deg, {within_10_deg(rot_sym)})" if rot_sym is not None else ""))
     add, floor = mean(full, "auc_add"), mean("box-only", "auc_add")
     if add is not None and floor is not None:
         lines.append(f"- ADD AUC >= box-only + 30: {add:.1f} vs {floor:.1f} + 30 — "
