@@ -179,6 +179,18 @@ class TestPerfectAndPerturbed:
             assert inst["rotation_sym_deg"][j] == pytest.approx(sym, rel=1e-9)
             assert (inst["rotation_sym_deg"][j] < inst["rotation_deg"][j]) == (S > 1 and sym < inst["rotation_deg"][j])
 
+    def test_estimate_behind_the_camera_has_infinite_image_errors(self, objects):
+        # Half a turn about the optical axis and mirrored behind the camera: the plain perspective
+        # divide would put it next to the truth; the evaluator's kernel must agree with the public
+        # functions that call it undefined.
+        R_gt, t_gt = torch.eye(3, dtype=torch.float64), torch.tensor([0.0, 0.0, 0.9], dtype=torch.float64)
+        R_est = torch.diag(torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64))
+        ev = PoseEvaluator(objects)
+        ev.update(prediction([1], [(R_est, -t_gt)], boxes=False), target([1], [(R_gt, t_gt)]))
+        inst = ev.instance_errors()
+        assert bool(inst["matched"][0])
+        assert math.isinf(inst["projection_px"][0]) and math.isinf(inst["mspd"][0])
+        assert inst["add"][0] == pytest.approx(1.8, abs=0.1)  # the 3D errors stay finite
 
 class TestMatching:
     def test_missing_detection_is_a_failure(self, objects):

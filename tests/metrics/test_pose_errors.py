@@ -431,6 +431,30 @@ class TestProjectionError:
         )
         assert math.isinf(e.item())
 
+    @pytest.mark.parametrize("fn", ["projection_error", "mspd"])
+    def test_estimate_behind_the_camera_is_infinite(self, fn):
+        # Turned half a turn about the optical axis and put behind the camera, the estimate's
+        # points divide by negative depths and land next to the true projections (BOP's plain
+        # perspective divide gives 2-7 px here); a pose behind the camera is as wrong as can be.
+        pts = object_points()
+        R_gt = torch.eye(3, dtype=torch.float64)[None]
+        t_gt = torch.tensor([[0.0, 0.0, 0.9]], dtype=torch.float64)
+        R_est = torch.diag(torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64))[None]
+        t_est = -t_gt
+        mirrored = ref_proj(R_est[0].numpy(), t_est[0].numpy(), R_gt[0].numpy(), t_gt[0].numpy(), K_NP, pts.numpy())
+        assert mirrored < 10.0  # what the plain divide would report
+        e = projection_error(R_est, t_est, R_gt, t_gt, pts, K) if fn == "projection_error" else (
+            mspd(R_est, t_est, R_gt, t_gt, pts, K))
+        assert math.isinf(e.item())
+
+    def test_one_point_behind_the_camera_is_infinite(self):
+        # An object straddling the camera plane has no defined projection either.
+        pts = torch.tensor([[0.0, 0.0, -0.5], [0.01, 0.0, 0.0]], dtype=torch.float64)
+        R = torch.eye(3, dtype=torch.float64)[None]
+        t_gt = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
+        e = projection_error(R, torch.tensor([[0.0, 0.0, 0.4]], dtype=torch.float64), R, t_gt, pts, K)
+        assert math.isinf(e.item())
+
 
 # -------------------------------------------------------------------------------------- MSSD/MSPD
 

@@ -243,11 +243,15 @@ def _project(K: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
     fx, s, cx = K[..., 0, 0, None], K[..., 0, 1, None], K[..., 0, 2, None]
     fy, cy = K[..., 1, 1, None], K[..., 1, 2, None]
     X, Y, Z = x[..., 0, :], x[..., 1, :], x[..., 2, :]
-    return (fx * X + s * Y) / Z + cx, (fy * Y) / Z + cy
+    # A point on or behind the camera plane (z <= 0) has no image: NaN, which
+    # _infinite_where_undefined turns into an infinite error. The plain divide (BOP's project_pts)
+    # would mirror a point behind the camera back into the image, next to where it belongs.
+    inv_z = torch.where(Z > 0, 1.0 / Z, torch.full_like(Z, math.nan))
+    return (fx * X + s * Y) * inv_z + cx, (fy * Y) * inv_z + cy
 
 
 def _infinite_where_undefined(e: Tensor) -> Tensor:
-    # A point on the camera plane (z = 0) projects to infinity: the estimate is as wrong as can be.
+    # A pose with a point on or behind the camera plane: the estimate is as wrong as can be.
     return torch.nan_to_num(e, nan=math.inf)
 
 
@@ -584,7 +588,9 @@ def projection_error(R_est: Tensor, t_est: Tensor, R_gt: Tensor, t_gt: Tensor, p
     ``e = mean_p || pi(K (R_est p + t_est)) - pi(K (R_gt p + t_gt)) ||`` with ``pi(x) = x[:2] / x[2]``
     (Brachmann et al., CVPR 2016; BOP's ``proj``). BOP orders this as ``proj(R_e, t_e, R_g, t_g, K,
     pts)``; here ``points`` keeps the fifth place of every point-based error and ``K`` follows.
-    An estimate that puts a model point on the camera plane (``z = 0``) gets an infinite error.
+    A pose (estimate or ground truth) that puts a model point on or behind the camera plane
+    (``z <= 0``) gets an infinite error: such a point has no image (BOP's plain perspective divide
+    would mirror it back into the image).
 
     Args:
         R_est, t_est, R_gt, t_gt: poses as in :func:`add`.
@@ -725,7 +731,7 @@ def mspd(
     ``MSPD = min_{S} max_p || pi(K (R_est p + t_est)) - pi(K (R_gt S)(p)) ||`` in pixels, as BOP's
     ``mspd``. BOP writes ``mspd(R_e, t_e, R_g, t_g, K, pts, syms)``; here ``points`` keeps the
     fifth place and ``K`` follows. BOP thresholds it at 5..50 px scaled by ``image width / 640``.
-    An estimate that puts a model point on the camera plane gets an infinite error.
+    A pose that puts a model point on or behind the camera plane (``z <= 0``) gets an infinite error.
 
     Args:
         R_est, t_est, R_gt, t_gt: poses as in :func:`add`.
