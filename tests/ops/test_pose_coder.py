@@ -459,6 +459,23 @@ class TestDirectBadInput:
         with pytest.raises(ValueError, match=r"t_m2c must place the object in front of the camera \(z > 0\)"):
             encode_pose_direct(torch.eye(3)[None], torch.tensor([[0.0, 0.0, -1.0]]), boxes, K)
 
+    @pytest.mark.parametrize(
+        "code, what",
+        [([1e-13, 0.0, 0.0, 1e-13], "a non-zero quaternion"), ([1e-13, 0, 0, 0, 1e-13, 0], "two linearly independent")],
+    )
+    def test_code_below_the_normalization_floor(self, code, what):
+        # normalize() floors norms at 1e-12: a float64 code below it would decode to a matrix that
+        # is no rotation (det 0.96 for this quaternion, 1e-4 for this 6D code); it must be refused.
+        K = make_K()
+        boxes = torch.tensor([[100.0, 100.0, 200.0, 180.0]], dtype=torch.float64)
+        rot = torch.tensor([code], dtype=torch.float64)
+        coder = PoseCoder("quat" if len(code) == 4 else "6d")
+        trans, size = torch.zeros(1, 3, dtype=torch.float64), torch.tensor([0.1], dtype=torch.float64)
+        with pytest.raises(ValueError, match=f"rot_code must be {what}"):
+            coder.decode(rot, trans, boxes, K, size)
+        R, _ = coder.decode(rot * 1e3, trans, boxes, K, size)
+        assert torch.linalg.det(R).item() == pytest.approx(1.0, abs=1e-12)  # just above the floor: a rotation
+
     def test_zero_quaternion(self):
         K = make_K(dtype=torch.float32)
         boxes = torch.tensor([[100.0, 100.0, 200.0, 180.0]])

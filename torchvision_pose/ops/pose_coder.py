@@ -53,6 +53,9 @@ from torchvision_pose.ops.rotations import (
 __all__ = ["PoseCoder", "encode_pose", "decode_pose", "encode_pose_direct", "decode_pose_direct", "PARAMETERIZATIONS"]
 
 _ROTATION_DIMS = {"quat": 4, "6d": 6}
+# The norm floor of the code normalizations (kornia.geometry.conversions.normalize_quaternion and
+# torch.nn.functional.normalize both default to eps = 1e-12).
+_NORMALIZE_FLOOR = 1e-12
 
 #: The choices of ``parameterization`` of :class:`PoseCoder`: ``"roi"`` (the virtual RoI camera,
 #: :func:`encode_pose`) and ``"direct"`` (egocentric rotation, image-plane offset and log depth,
@@ -105,20 +108,28 @@ def _check_rotations(R: object, name: str) -> Tensor:
 
 
 def _check_rotation_code(rot_code: Tensor, rotation_repr: str) -> None:
-    """Reject codes that normalize to no rotation (a zero quaternion, parallel 6D columns)."""
+    """Reject codes that normalize to no rotation (a zero quaternion, parallel 6D columns).
+
+    The normalizations floor a norm at ``_NORMALIZE_FLOOR`` (Kornia's and ``F.normalize``'s 1e-12):
+    below it a float64 code would decode to a matrix that is no rotation, so the threshold is the
+    larger of that floor and the dtype's epsilon.
+    """
     if not rot_code.numel():
         return
-    eps = torch.finfo(rot_code.dtype).eps
+    floor = max(torch.finfo(rot_code.dtype).eps, _NORMALIZE_FLOOR)
     if rotation_repr == "quat":
         norm = torch.linalg.vector_norm(rot_code, dim=-1)
-        bad = norm <= eps
-        what = "a non-zero quaternion"
+        bad = norm <= floor
+        what = f"a non-zero quaternion (norm above {floor:.3g})"
     else:
         a1, a2 = rot_code[:, :3], rot_code[:, 3:]
         cross = torch.linalg.vector_norm(torch.linalg.cross(a1, a2, dim=-1), dim=-1)
-        scale = torch.linalg.vector_norm(a1, dim=-1) * torch.linalg.vector_norm(a2, dim=-1)
-        bad = (cross <= eps * scale) | (scale == 0)
-        what = "two linearly independent columns"
+        n1 = torch.linalg.vector_norm(a1, dim=-1)
+        scale = n1 * torch.linalg.vector_norm(a2, dim=-1)
+        # cross / |a1| is the length of a2's part orthogonal to a1, which Gram-Schmidt normalizes.
+        bad = (cross <= torch.finfo(rot_code.dtype).eps * scale) | (n1 <= floor) | (cross <= floor * n1)
+        what = (f"two linearly independent columns (the first, and the second's part orthogonal to it, of "
+                f"norm above {floor:.3g})")
     if bool(bad.any()):
         i = int(torch.nonzero(bad)[0])
         raise ValueError(f"rot_code must be {what} in every row, instead got {rot_code[i].tolist()} at index {i}")
