@@ -99,6 +99,9 @@ def test_bad_estimates(tmp_path):
     ests[1]["time"] = 9.0  # same image as estimate 0
     with pytest.raises(ValueError, match=r"results\[1\]\['time'\] must equal the time"):
         write_bop_results(path, ests)
+    for bad in (float("nan"), float("inf"), -0.5):
+        with pytest.raises(ValueError, match=r"results\[0\]\['time'\] must be a finite number of seconds >= 0 or -1"):
+            write_bop_results(path, [dict(estimates(1)[0], time=bad)])
     with pytest.raises(ValueError, match=r"results\[0\]\['R'\] must have shape \(3, 3\)"):
         write_bop_results(path, [dict(estimates(1)[0], R=np.eye(2))])
     with pytest.raises(ValueError, match=r"missing \['obj_id'\]"):

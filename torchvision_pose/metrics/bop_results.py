@@ -111,6 +111,9 @@ def write_bop_results(path: str | os.PathLike, results: Iterable[Mapping[str, An
         depths.append(float(np.linalg.norm(t_mm)))
         run_time = res.get("time", -1.0)
         run_time = float(run_time.item() if isinstance(run_time, Tensor) else run_time)
+        if run_time != -1.0 and not (math.isfinite(run_time) and run_time >= 0):
+            raise ValueError(f"{where}['time'] must be a finite number of seconds >= 0 or -1 (unknown), "
+                             f"instead got {run_time}")
         previous = times.setdefault((scene_id, im_id), run_time)
         if previous != run_time:
             raise ValueError(
