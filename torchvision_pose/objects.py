@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-__all__ = ["ObjectSet", "UNITS", "bop_symmetries", "box_corners", "continuous_symmetries", "max_distance",
+__all__ = ["BOP_CONTINUOUS_STEPS", "ObjectSet", "UNITS", "bop_symmetries", "box_corners", "continuous_symmetries", "max_distance",
            "reference_size"]
 
 # A mesh whose diameter falls outside this range (in metres) after unit conversion almost surely
@@ -28,6 +28,11 @@ _PLAUSIBLE_DIAMETER_M = (1e-3, 10.0)
 
 #: Length units accepted for meshes and points, as metres per unit.
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+
+#: Angles at which the BOP toolkit samples a continuous symmetry for evaluation
+#: (``misc.get_symmetry_transformations`` with ``max_sym_disc_step = 0.01``: ``ceil(pi / 0.01)``,
+#: so that no surface point moves more than 1 % of the diameter between two samples).
+BOP_CONTINUOUS_STEPS = math.ceil(math.pi / 0.01)
 
 
 def box_corners(points: Tensor) -> Tensor:
@@ -523,6 +528,24 @@ class ObjectSet(nn.Module):
             symmetric=d.get("symmetric"), symmetries=d.get("symmetries"),
             num_symmetries=d.get("num_symmetries"), obj_ids=d.get("obj_ids"),
         )
+
+    def with_symmetries(self, symmetries: Sequence[Tensor | np.ndarray | Sequence[np.ndarray] | None]) -> ObjectSet:
+        """A copy whose symmetry transforms are ``symmetries`` (one entry per object: ``(S_k, 4, 4)``
+        model-frame transforms in metres, or ``None`` for none; the identity is added if missing),
+        on this set's device. The ``symmetric`` flags are kept.
+
+        For instance the evaluation's copy of a model's objects with a dataset's symmetries sampled
+        as densely as the BOP toolkit samples them (``continuous_steps=BOP_CONTINUOUS_STEPS``),
+        while the model keeps the coarser sampling its symmetric loss pays for.
+        """
+        sym_t, sym_n = _pack_symmetries(
+            [None if s is None else [np.asarray(m.detach().cpu().double() if isinstance(m, Tensor) else m)
+                                     for m in s] for s in symmetries],
+            len(self), 1.0,
+        )
+        d = self.to_dict()
+        d["symmetries"], d["num_symmetries"] = sym_t, sym_n
+        return ObjectSet.from_dict(d).to(self.points.device)
 
     def with_ref_sizes(self, ref_sizes: Tensor) -> ObjectSet:
         """A copy whose depth-prior reference sizes are ``ref_sizes`` ``(C,)`` metres (e.g. fitted

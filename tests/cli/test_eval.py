@@ -73,3 +73,28 @@ def test_another_architecture_in_the_checkpoint_is_refused(tmp_path, tmp_path_fa
     assert main(["eval", "--checkpoint", str(path), "--output", str(tmp_path / "e")]) == 1
     assert "do not fit the model: 1 entries of another shape (e.g. ['backbone.fpn.inner_blocks.0.0.weight (1,)" in (
         capsys.readouterr().err)
+
+
+def test_eval_uses_the_datasets_symmetries_at_bops_sampling(tmp_path, tmp_path_factory, monkeypatch):
+    # The model samples the can's continuous symmetry at 36 angles for its loss; the BOP toolkit
+    # evaluates at 315 (max_sym_disc_step 0.01), and so must tvpose eval.
+    import torchvision_pose.metrics as metrics
+    from torchvision_pose.objects import BOP_CONTINUOUS_STEPS
+
+    seen = []
+    original = metrics.PoseEvaluator.__init__
+
+    def spy(self, objects, **kwargs):
+        seen.append(objects)
+        original(self, objects, **kwargs)
+
+    monkeypatch.setattr(metrics.PoseEvaluator, "__init__", spy)
+    run = tiny.tiny_run(tmp_path_factory)
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    can = ckpt["objects"]["names"].index("can")
+    assert int(ckpt["objects"]["num_symmetries"][can]) == 36
+    with tiny.one_thread():
+        assert main(["eval", "--checkpoint", str(run / "checkpoint.pt"), "--output", str(tmp_path / "e"),
+                     "--max-images", "1"]) == 0
+    assert BOP_CONTINUOUS_STEPS == 315 and int(seen[0].num_symmetries[can]) == 315
+    assert int(seen[0].num_symmetries[ckpt["objects"]["names"].index("bracket")]) == 1

@@ -22,10 +22,10 @@ from torch.utils.data import Dataset
 from torchvision_pose.engine.data import batch_to_device, build_eval_loader
 from torchvision_pose.engine.distributed import DistInfo, broadcast_object, gather_objects, unwrap
 from torchvision_pose.engine.trainer import autocast
-from torchvision_pose.objects import ObjectSet
+from torchvision_pose.objects import BOP_CONTINUOUS_STEPS, ObjectSet
 
 __all__ = ["predict_batch", "evaluate_model", "scalar_metrics", "PREDICTION_KEYS", "dataset_objects_differences",
-           "open_eval_dataset", "evaluate_checkpoint"]
+           "dataset_models", "with_dataset_symmetries", "open_eval_dataset", "evaluate_checkpoint"]
 
 #: The per-detection outputs of a PoseRCNN kept for evaluation and prediction files.
 PREDICTION_KEYS = ("boxes", "labels", "scores", "rotations", "quaternions", "translations")
@@ -155,22 +155,46 @@ def dataset_objects_differences(model_objects: ObjectSet, dataset_objects: Objec
     return diffs
 
 
-def open_eval_dataset(kind: str, root: str | os.PathLike, split: str, objects: ObjectSet) -> Dataset:
+def dataset_models(kind: str, root: str | os.PathLike) -> ObjectSet | None:
+    """A dataset folder's own object models (``None`` when it has none): 64 points each, enough
+    for :func:`dataset_objects_differences`, and for a BOP ``models_info.json`` its symmetries,
+    continuous ones sampled at the BOP toolkit's :data:`~torchvision_pose.objects.BOP_CONTINUOUS_STEPS`."""
+    root = Path(root)
+    if kind in ("bop", "synthetic") and (root / "models" / "models_info.json").exists():
+        return ObjectSet.from_bop_models(root / "models", num_points=64, continuous_steps=BOP_CONTINUOUS_STEPS)
+    if kind == "ycbv" and (root / "models").is_dir():
+        from torchvision_pose.datasets import ycbv_objects
+
+        return ycbv_objects(root / "models", 64)
+    return None
+
+
+def with_dataset_symmetries(objects: ObjectSet, dataset_objects: ObjectSet) -> ObjectSet:
+    """``objects`` with the symmetry transforms of the same objects (by dataset object id) in
+    ``dataset_objects``: to evaluate with the symmetries a BOP dataset's ``models_info.json``
+    defines, sampled as the BOP toolkit samples them (:func:`dataset_models`), where the model may
+    carry a coarser sampling for its training loss. Objects the dataset does not have keep theirs;
+    the ``symmetric`` (ADD-S) flags are the model's."""
+    by_id = {int(i): k for k, i in enumerate(dataset_objects.obj_ids.tolist())}
+    symmetries = []
+    for k, obj_id in enumerate(objects.obj_ids.tolist()):
+        src, j = (dataset_objects, by_id[int(obj_id)]) if int(obj_id) in by_id else (objects, k)
+        symmetries.append(src.symmetries[j, : int(src.num_symmetries[j])].detach().cpu().double())
+    return objects.with_symmetries(symmetries)
+
+
+def open_eval_dataset(kind: str, root: str | os.PathLike, split: str, objects: ObjectSet, *,
+                      dataset_objects: ObjectSet | None = None) -> Dataset:
     """Open a dataset split labelled with a model's objects, after checking that the dataset's
-    own models are those objects (:func:`dataset_objects_differences`)."""
+    own models (``dataset_objects``, read by :func:`dataset_models` when not given) are those
+    objects (:func:`dataset_objects_differences`)."""
     from torchvision_pose.engine.data import open_dataset
     from torchvision_pose.engine.errors import IncompatibleCheckpointError
 
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"dataset folder {root} does not exist")
-    own = None
-    if kind in ("bop", "synthetic") and (root / "models" / "models_info.json").exists():
-        own = ObjectSet.from_bop_models(root / "models", num_points=64)
-    elif kind == "ycbv" and (root / "models").is_dir():
-        from torchvision_pose.datasets import ycbv_objects
-
-        own = ycbv_objects(root / "models", 64)
+    own = dataset_objects if dataset_objects is not None else dataset_models(kind, root)
     if own is not None:
         diffs = dataset_objects_differences(objects, own)
         if diffs:
@@ -214,8 +238,14 @@ def evaluate_checkpoint(
     if root is None:
         raise ValueError("give the dataset folder (--data DIR): the checkpoint does not name one")
     split = split or cfg.get("val_split") or "test"
-    ds = open_eval_dataset(kind, root, split, objects)
-    result = evaluate_model(model, ds, objects, device=dev, batch_size=batch_size, workers=workers,
+    if not Path(root).is_dir():
+        raise FileNotFoundError(f"dataset folder {root} does not exist")
+    own = dataset_models(kind, root)
+    ds = open_eval_dataset(kind, root, split, objects, dataset_objects=own)
+    # A BOP dataset's errors use its own symmetries, as the BOP toolkit samples them (the model's
+    # may be coarser); YCB-Video's own format has none to give, only ADD-S flags.
+    eval_objects = with_dataset_symmetries(objects, own) if own is not None and kind != "ycbv" else objects
+    result = evaluate_model(model, ds, eval_objects, device=dev, batch_size=batch_size, workers=workers,
                             max_images=max_images, out_dir=out_dir, matching=matching)
     Path(out_dir, "eval_info.json").write_text(json.dumps({
         "checkpoint": str(checkpoint), "dataset": kind, "data": str(root), "split": split,
