@@ -25,15 +25,29 @@ class ToyDataset(Dataset):
         return image, target
 
 
+class _NaNGradient(torch.autograd.Function):
+    """The identity, whose backward pass returns NaN: a finite loss with a non-finite gradient."""
+
+    @staticmethod
+    def forward(ctx, x):
+        return x.clone()
+
+    @staticmethod
+    def backward(ctx, grad):
+        return grad * float("nan")
+
+
 class ToyModel(nn.Module):
     """Loss terms ``loss_a`` (a regression of each image's mean to its target, mean over the
-    batch) and ``loss_b`` (weight decay-like); ``nan_at`` makes ``loss_b`` NaN from that call on."""
+    batch) and ``loss_b`` (weight decay-like); ``nan_at`` makes ``loss_b`` NaN from that call on,
+    ``nan_grad_at`` makes its gradient NaN (the loss stays finite)."""
 
-    def __init__(self, nan_at: int | None = None, noisy: bool = False) -> None:
+    def __init__(self, nan_at: int | None = None, noisy: bool = False, nan_grad_at: int | None = None) -> None:
         super().__init__()
         self.lin = nn.Linear(3, 1)
         self.calls = 0
         self.nan_at = nan_at
+        self.nan_grad_at = nan_grad_at
         self.noisy = noisy
 
     def forward(self, images, targets):
@@ -45,5 +59,7 @@ class ToyModel(nn.Module):
         loss_b = (self.lin.weight ** 2).sum() * 0.01
         if self.nan_at is not None and self.calls >= self.nan_at:
             loss_b = loss_b * float("nan")
+        if self.nan_grad_at is not None and self.calls >= self.nan_grad_at:
+            loss_b = _NaNGradient.apply(loss_b)
         self.calls += 1
         return {"loss_a": ((pred - y) ** 2).mean(), "loss_b": loss_b}

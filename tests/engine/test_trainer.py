@@ -71,9 +71,9 @@ def test_no_trainable_parameter_is_a_clear_error():
         build_optimizer(m.parameters())
 
 
-def _setup(seed=0, nan_at=None, total=6):
+def _setup(seed=0, nan_at=None, total=6, nan_grad_at=None):
     torch.manual_seed(seed)
-    model = ToyModel(nan_at=nan_at, noisy=True)
+    model = ToyModel(nan_at=nan_at, noisy=True, nan_grad_at=nan_grad_at)
     opt = build_optimizer(model.parameters(), lr=0.01)
     sched = build_lr_scheduler(opt, total_steps=total, schedule="cosine", warmup_iters=2)
     sampler = EpochSampler(5, batch_size=2, seed=seed)  # 2 batches per epoch: crosses epochs
@@ -127,6 +127,43 @@ def test_nonfinite_loss_stops_naming_the_term(tmp_path):
     assert diag["nonfinite_terms"] == ["loss_b"] and math.isfinite(diag["losses"]["loss_a"])
     assert len(diag["images"]) == 2 and "value" in diag["targets"][0]
     assert all(torch.isfinite(p).all() for p in model.parameters())  # no update was made with it
+
+
+@pytest.mark.parametrize("clip", [None, 1.0])
+def test_nonfinite_gradient_stops_before_the_update(tmp_path, clip):
+    # Every loss term finite, the gradient NaN: with clipping, clip_grad_norm_ spreads the NaN into
+    # every gradient; the step must not be taken, nor a checkpoint written after it.
+    model, opt, sched, sampler, loader = _setup(nan_grad_at=2)
+    saved = []
+    with pytest.raises(NonFiniteLossError) as e:
+        fit(model, opt, sched, loader, sampler, total_steps=6, diagnostic_dir=tmp_path, clip_grad_norm=clip,
+            checkpoint_every=1, on_checkpoint=lambda step, result: saved.append(step), progress=False)
+    err = e.value
+    assert err.terms == ["gradient"] and err.step == 2 and saved == [1, 2]
+    assert "the gradient became non-finite (norm nan) at step 2" in str(err)
+    assert "every loss term was finite (loss_a=" in str(err)
+    assert "no update was made with it, and the last checkpoint is as it was" in str(err)
+    assert torch.load(err.diagnostic, weights_only=True)["nonfinite_terms"] == ["gradient"]
+    assert all(torch.isfinite(p).all() for p in model.parameters())
+
+
+def test_nonfinite_weights_are_not_checkpointed(tmp_path):
+    # A finite loss and gradient, but a step that overflows the weights (as too large a learning
+    # rate would): the checkpoint after it must not replace the last good one.
+    model, opt, sched, sampler, loader = _setup()
+
+    def overflow(optimizer, args, kwargs):
+        with torch.no_grad():
+            model.lin.weight.fill_(float("inf"))
+
+    opt.register_step_post_hook(overflow)
+    saved = []
+    with pytest.raises(NonFiniteLossError) as e:
+        fit(model, opt, sched, loader, sampler, total_steps=6, checkpoint_every=1,
+            on_checkpoint=lambda step, result: saved.append(step), progress=False)
+    assert saved == [] and e.value.terms == ["parameters"] and e.value.step == 1
+    assert "parameters became non-finite at step 1 (lin.weight" in str(e.value)
+    assert "the checkpoint of this step was not written; the last one is as it was" in str(e.value)
 
 
 def test_log_csv_clip_and_bf16_autocast(tmp_path):

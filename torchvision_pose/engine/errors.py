@@ -19,8 +19,9 @@ class IncompatibleCheckpointError(CheckpointError, ValueError):
 
 
 class NonFiniteLossError(FloatingPointError):
-    """A loss term became NaN or infinite; the message names the term, the step and the
-    diagnostic file written for it."""
+    """A loss term, the gradient (``terms == ["gradient"]``) or, before a checkpoint, the weights
+    (``["parameters"]``) became NaN or infinite; the message names what, the step and the
+    diagnostic file written for it (none for the weights)."""
 
     def __init__(self, message: str, *, terms: list[str], step: int, diagnostic: str | None) -> None:
         super().__init__(message)

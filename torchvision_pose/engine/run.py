@@ -10,7 +10,7 @@ restores a checkpoint when resuming, and hands explicit objects to
 * ``checkpoint.pt``: the latest checkpoint, replaced atomically (rank 0 only);
 * ``metrics.csv`` and ``tensorboard/``: losses, learning rate, throughput, evaluation metrics;
 * ``eval/``: the evaluator's JSON, Markdown and curves of the last evaluation;
-* ``nonfinite_step*.pt``: a diagnostic, if a loss became NaN/inf.
+* ``nonfinite_step*.pt``: a diagnostic, if a loss or the gradient became NaN/inf.
 """
 
 from __future__ import annotations
@@ -181,7 +181,8 @@ def train(cfg: TrainConfig, *, dist: DistInfo | None = None) -> TrainResult:
         IncompatibleCheckpointError: ``--resume``/``--init`` names a checkpoint of another
             architecture or ObjectSet (the message lists what differs).
         CheckpointError: a checkpoint cannot be read or written (the last good one is kept).
-        NonFiniteLossError: a loss term became NaN/inf (a diagnostic file is written).
+        NonFiniteLossError: a loss term or the gradient became NaN/inf (a diagnostic file is
+            written), or the weights did before a checkpoint (which is then not written).
     """
     cfg.validate()
     flushed = subnormals_flushed()

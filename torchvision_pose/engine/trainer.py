@@ -222,17 +222,39 @@ def train_step(
     else:
         total.backward()
     grad_norm = None
+    params = [p for g in optimizer.param_groups for p in g["params"] if p.grad is not None]
     if clip_grad_norm is not None:
         if scaler is not None:
             scaler.unscale_(optimizer)
-        params = [p for g in optimizer.param_groups for p in g["params"] if p.grad is not None]
         grad_norm = float(torch.nn.utils.clip_grad_norm_(params, clip_grad_norm))
+    elif scaler is None and params:
+        grad_norm = float(torch.nn.utils.get_total_norm([p.grad for p in params]))
+    if scaler is None and grad_norm is not None and not math.isfinite(grad_norm):
+        # Finite losses, a NaN/inf gradient (a backward overflow, a bad custom op): stepping would
+        # write it into every weight (clipping spreads it to every gradient). The gradients are
+        # all-reduced, so every rank sees the same norm and stops alike. (A GradScaler skips such
+        # steps itself and lowers its scale: that is how float16 training goes on.)
+        optimizer.zero_grad(set_to_none=True)
+        return StepResult(losses, ["gradient"], ["gradient"], grad_norm)
     if scaler is not None:
         scaler.step(optimizer)
         scaler.update()
     else:
         optimizer.step()
     return StepResult(losses, [], [], grad_norm)
+
+
+def _check_finite_parameters(model: nn.Module, step: int, lr: float) -> None:
+    """Refuse to checkpoint weights that overflowed (finite losses and gradients, too large a
+    step): the last good checkpoint must stay the one a resume starts from."""
+    bad = [name for name, p in model.named_parameters() if not bool(torch.isfinite(p.detach()).all())]
+    if bad:
+        shown = ", ".join(bad[:3]) + (f" and {len(bad) - 3} more" if len(bad) > 3 else "")
+        raise NonFiniteLossError(
+            f"the model's parameters became non-finite at step {step} ({shown}; lr {lr:.3g}): the checkpoint "
+            f"of this step was not written; the last one is as it was",
+            terms=["parameters"], step=step, diagnostic=None,
+        )
 
 
 # --------------------------------------------------------------------------------- the loop
@@ -350,12 +372,17 @@ def fit(
                         diag = _write_diagnostic(Path(diagnostic_dir), step, dist.rank, out.losses,
                                                  out.local_nonfinite, images, targets, lr)
                     paths = [p for p in gather_objects(diag, dist) if p]
-                    values = ", ".join(f"{k}={out.losses[k]}" for k in out.nonfinite)
                     where = f"; the batch and loss values were saved to {', '.join(paths)}" if paths else ""
+                    if out.nonfinite == ["gradient"]:
+                        values = ", ".join(f"{k}={v:.4g}" for k, v in out.losses.items())
+                        what = (f"the gradient became non-finite (norm {out.grad_norm}) at step {step} (epoch "
+                                f"{epoch}, lr {lr:.3g}) though every loss term was finite ({values})")
+                    else:
+                        values = ", ".join(f"{k}={out.losses[k]}" for k in out.nonfinite)
+                        what = (f"loss term{'s' if len(out.nonfinite) > 1 else ''} {', '.join(out.nonfinite)} "
+                                f"became non-finite ({values}) at step {step} (epoch {epoch}, lr {lr:.3g})")
                     raise NonFiniteLossError(
-                        f"loss term{'s' if len(out.nonfinite) > 1 else ''} {', '.join(out.nonfinite)} became "
-                        f"non-finite ({values}) at step {step} (epoch {epoch}, lr {lr:.3g}){where}; no "
-                        f"update was made with it, and the last checkpoint is as it was",
+                        f"{what}{where}; no update was made with it, and the last checkpoint is as it was",
                         terms=out.nonfinite, step=step, diagnostic=paths[0] if paths else None,
                     )
                 scheduler.step()
@@ -378,6 +405,7 @@ def fit(
                     if result.metrics:
                         bar.write(f"step {step}: " + ", ".join(f"{k} {v:.4g}" for k, v in result.metrics.items()))
                 if on_checkpoint is not None and (final or (checkpoint_every and step % checkpoint_every == 0)):
+                    _check_finite_parameters(model, step, lr)
                     on_checkpoint(step, result)
                 t_last = time.perf_counter()  # evaluation and checkpoints are not step time
                 if final:
