@@ -109,6 +109,28 @@ def test_resume_of_another_runs_checkpoint_into_a_run_folder_is_refused(tmp_path
     assert (other / "checkpoint.pt").read_bytes() == before
 
 
+def test_resume_of_a_pretrained_backbones_run_needs_no_network(tmp_path, tmp_path_factory, monkeypatch):
+    # The run started from ImageNet weights (their download stood in for here); resuming it on
+    # an offline machine rebuilds that architecture and loads the checkpoint, downloading nothing.
+    import torch.hub
+
+    from torchvision_pose.engine.builders import skip_weight_downloads
+
+    out = tmp_path / "pretrained"
+    args = [*tiny.train_args(out, tiny.data_dir(tmp_path_factory), iterations=2),
+            "--weights-backbone", "ResNet18_Weights.IMAGENET1K_V1"]
+    with tiny.one_thread(), skip_weight_downloads():
+        assert main(args) == 0
+
+    def refuse(*a, **k):
+        raise AssertionError("resuming must not download weights")
+
+    monkeypatch.setattr(torch.hub, "load_state_dict_from_url", refuse)
+    with tiny.one_thread():
+        assert main(["train", "--output", str(out), "--resume"]) == 0
+        assert main(["eval", "--checkpoint", str(out), "--output", str(tmp_path / "e"), "--max-images", "1"]) == 0
+
+
 def test_resume_refuses_changed_options(tmp_path_factory, capsys):
     run = tiny.tiny_run(tmp_path_factory)
     assert main(["train", "--output", str(run), "--resume", "--lr", "0.5"]) == 1

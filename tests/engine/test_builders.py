@@ -40,3 +40,50 @@ def test_weights_of_another_shape_are_listed():
     with pytest.raises(IncompatibleCheckpointError,
                        match=r"entries of another shape \(e\.g\. \['roi_heads\.box_predictor"):
         load_model_weights(small, other.state_dict(), "x.pt")
+
+
+def _no_network(monkeypatch):
+    import torch.hub
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a rebuild from a checkpoint must not download weights")
+
+    monkeypatch.setattr(torch.hub, "load_state_dict_from_url", refuse)
+
+
+def test_a_pretrained_backbones_checkpoint_is_rebuilt_offline_with_its_frozen_norms(monkeypatch):
+    # A run started from ImageNet weights has FrozenBatchNorm2d layers (no num_batches_tracked) and
+    # frozen early stages; the rebuild must give that architecture without downloading anything.
+    from torchvision.ops.misc import FrozenBatchNorm2d
+
+    from torchvision_pose.engine.builders import skip_weight_downloads
+
+    kw = {**KW, "weights_backbone": "ResNet18_Weights.IMAGENET1K_V1"}
+    torch.manual_seed(0)
+    with skip_weight_downloads():  # stands for the download of the original run
+        model = build_model("posercnn_resnet18_fpn", _objects(), kw).eval()
+    assert any(isinstance(m, FrozenBatchNorm2d) for m in model.modules())
+    ckpt = make_checkpoint(model, builder="posercnn_resnet18_fpn", builder_kwargs=kw, objects=_objects())
+    _no_network(monkeypatch)
+    again = model_from_checkpoint(ckpt)
+    assert [type(m) for m in again.modules()] == [type(m) for m in model.modules()]
+    assert [p.requires_grad for p in again.parameters()] == [p.requires_grad for p in model.parameters()]
+    image, K = torch.rand(3, 48, 64), torch.tensor([[60.0, 0, 32], [0, 60, 24], [0, 0, 1]])
+    with torch.no_grad():
+        a, b = model([image], intrinsics=K)[0], again([image], intrinsics=K)[0]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_skip_weight_downloads_restores_loading():
+    from torchvision.models._api import WeightsEnum
+
+    from torchvision_pose.engine.builders import skip_weight_downloads
+
+    before = (WeightsEnum.get_state_dict, torch.nn.Module.load_state_dict)
+    with pytest.raises(RuntimeError, match="inside"):
+        with skip_weight_downloads():
+            raise RuntimeError("inside")
+    assert (WeightsEnum.get_state_dict, torch.nn.Module.load_state_dict) == before
+    m = torch.nn.Linear(2, 2)
+    with pytest.raises(RuntimeError, match="Missing key"):
+        m.load_state_dict({})  # strict loading is back

@@ -8,10 +8,12 @@ named (a checkpoint cannot make the engine call an arbitrary function).
 
 from __future__ import annotations
 
+import contextlib
 import os
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
+from unittest import mock
 
 import torch
 from torch import nn
@@ -21,7 +23,7 @@ from torchvision_pose.engine.errors import IncompatibleCheckpointError
 from torchvision_pose.objects import ObjectSet
 
 __all__ = ["BUILDERS", "build_model", "model_from_checkpoint", "load_model_weights", "load_trained_model",
-           "load_detector_weights"]
+           "load_detector_weights", "rebuild_model", "skip_weight_downloads"]
 
 #: The builders a run or a checkpoint may name.
 BUILDERS = (
@@ -53,6 +55,55 @@ def build_model(name: str, objects: ObjectSet, kwargs: Mapping[str, Any] | None 
         return getattr(models, name)(objects=objects, **kwargs)
     except TypeError as e:
         raise TypeError(f"{name}: {e} (builder arguments given: {sorted(kwargs)})") from e
+
+
+class _NotDownloaded(dict):
+    """Stands for pretrained weights that a rebuild does not fetch (a checkpoint replaces them)."""
+
+
+@contextlib.contextmanager
+def skip_weight_downloads() -> Iterator[None]:
+    """Build models as if their torchvision weights (``weights``, ``weights_backbone``) had been
+    loaded, without fetching them: the architecture is the pretrained one (``FrozenBatchNorm2d``,
+    the frozen early stages, COCO's ``eps``), the weights stay at their initialisation.
+
+    For rebuilding a model whose checkpoint holds all of its weights (a resume, an ``--init``,
+    an evaluation), on a machine that may be offline. Building without the weights instead would
+    give another architecture (``BatchNorm2d``, every stage trainable). Inside the block,
+    ``WeightsEnum.get_state_dict`` returns a placeholder that ``load_state_dict`` skips; both
+    are restored on leaving it (the patch is process-wide: do not load other weights meanwhile).
+    """
+    from torchvision.models._api import WeightsEnum
+
+    from torchvision_pose.models import pose_rcnn
+
+    load = nn.Module.load_state_dict
+
+    def load_unless_placeholder(module: nn.Module, state_dict: Mapping[str, Any], *args: Any, **kwargs: Any):
+        if isinstance(state_dict, _NotDownloaded):
+            return torch.nn.modules.module._IncompatibleKeys([], [])
+        return load(module, state_dict, *args, **kwargs)
+
+    def detector_weights_unless_placeholder(model: nn.Module, state_dict: Mapping[str, Any], *args: Any) -> None:
+        if not isinstance(state_dict, _NotDownloaded):
+            load_detector(model, state_dict, *args)
+
+    load_detector = pose_rcnn._load_detector_weights
+    with mock.patch.object(WeightsEnum, "get_state_dict", lambda self, *a, **k: _NotDownloaded()), \
+            mock.patch.object(nn.Module, "load_state_dict", load_unless_placeholder), \
+            mock.patch.object(pose_rcnn, "_load_detector_weights", detector_weights_unless_placeholder):
+        yield
+
+
+def rebuild_model(name: str, objects: ObjectSet, kwargs: Mapping[str, Any] | None = None) -> nn.Module:
+    """:func:`build_model` for a model whose weights will all be loaded from a checkpoint: the
+    architecture its ``weights``/``weights_backbone`` give, nothing downloaded
+    (:func:`skip_weight_downloads`)."""
+    kwargs = dict(kwargs or {})
+    if kwargs.get("weights") is None and kwargs.get("weights_backbone") is None:
+        return build_model(name, objects, kwargs)
+    with skip_weight_downloads():
+        return build_model(name, objects, kwargs)
 
 
 def load_model_weights(model: nn.Module, state_dict: Mapping[str, torch.Tensor], source: str = "checkpoint") -> None:
@@ -91,8 +142,7 @@ def model_from_checkpoint(checkpoint: Mapping[str, Any], *, device: torch.device
     # Cloned: the model's buffers are loaded in place and must not write into the checkpoint dict.
     objects = ObjectSet.from_dict({k: (v.clone() if isinstance(v, torch.Tensor) else v)
                                    for k, v in checkpoint["objects"].items()})
-    kwargs = {k: v for k, v in checkpoint["builder_kwargs"].items() if k not in ("weights", "weights_backbone")}
-    model = build_model(checkpoint["builder"], objects, kwargs)
+    model = rebuild_model(checkpoint["builder"], objects, checkpoint["builder_kwargs"])
     load_model_weights(model, checkpoint["model"], source)
     return model.to(device).eval()
 

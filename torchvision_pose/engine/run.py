@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from torchvision_pose.engine import checkpoint as ckpt_io
-from torchvision_pose.engine.builders import build_model, load_detector_weights, load_model_weights
+from torchvision_pose.engine.builders import build_model, load_detector_weights, load_model_weights, rebuild_model
 from torchvision_pose.engine.config import RESUME_SAFE_FIELDS, TrainConfig, config_to_yaml
 from torchvision_pose.engine.data import (
     DatasetSplits,
@@ -248,7 +248,10 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
 
     # Same initial weights on every rank (DDP also broadcasts rank 0's), then per-rank streams.
     _seed_everything(cfg.seed)
-    model = build_model(cfg.model, objects, builder_kwargs)
+    # A resume or an --init loads every weight from its checkpoint: the architecture of the
+    # pretrained weights it names, without downloading them (an offline node can resume).
+    model = (rebuild_model if resume is not None or init is not None else build_model)(cfg.model, objects,
+                                                                                      builder_kwargs)
     if resume is not None:
         load_model_weights(model, resume["model"], f"checkpoint {resume_path}")
     elif init is not None:
