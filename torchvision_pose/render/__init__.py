@@ -5,8 +5,10 @@
 * :mod:`~torchvision_pose.render.backends`: the OpenGL (headless EGL) and ray-casting renderers;
 * :mod:`~torchvision_pose.render.synth`: :func:`generate_bop_dataset`, a complete BOP dataset.
 
-See ``docs/rendering.md``. moderngl and embreex are imported only when a renderer of that
-backend is created.
+See ``docs/rendering.md``. Importing this package imports torch (through
+:mod:`torchvision_pose.objects`) and trimesh, which itself imports embreex when it is installed;
+moderngl is imported only when an OpenGL renderer is created (:func:`create_renderer` with
+``backend="gl"`` or ``"auto"``).
 """
 
 from torchvision_pose.render.backends import (
