@@ -98,3 +98,21 @@ def test_eval_uses_the_datasets_symmetries_at_bops_sampling(tmp_path, tmp_path_f
                      "--max-images", "1"]) == 0
     assert BOP_CONTINUOUS_STEPS == 315 and int(seen[0].num_symmetries[can]) == 315
     assert int(seen[0].num_symmetries[ckpt["objects"]["names"].index("bracket")]) == 1
+
+
+def test_score_threshold_lowers_the_checkpoints(tmp_path, tmp_path_factory, capsys):
+    # A checkpoint whose model keeps no detection (box_score_thresh 1.0): eval keeps that by
+    # default, and --score-threshold lowers it.
+    ckpt = load_checkpoint(tiny.tiny_run(tmp_path_factory) / "checkpoint.pt")
+    ckpt["builder_kwargs"] = dict(ckpt["builder_kwargs"], box_score_thresh=1.0)
+    path = save_checkpoint(ckpt, tmp_path / "strict.pt")
+    with tiny.one_thread():
+        assert main(["eval", "--checkpoint", str(path), "--output", str(tmp_path / "a"), "--max-images", "2"]) == 0
+        assert "(0 detected)" in capsys.readouterr().out
+        assert main(["eval", "--checkpoint", str(path), "--output", str(tmp_path / "b"), "--max-images", "2",
+                     "--score-threshold", "0"]) == 0
+    assert "(0 detected)" not in capsys.readouterr().out
+    assert json.loads((tmp_path / "a" / "eval_info.json").read_text())["score_threshold"] == 1.0
+    assert json.loads((tmp_path / "b" / "eval_info.json").read_text())["score_threshold"] == 0.0
+    assert main(["eval", "--checkpoint", str(path), "--output", str(tmp_path / "c"), "--score-threshold", "2"]) == 1
+    assert "score_threshold must be a number in [0, 1], instead got 2.0" in capsys.readouterr().err

@@ -39,6 +39,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--max-images", type=positive_int, metavar="N", help="evaluate the first N images only")
     p.add_argument("--matching", choices=("score", "bop"), default="score",
                    help="detection-to-ground-truth matching (default: score)")
+    p.add_argument("--score-threshold", type=float, default=None, metavar="S",
+                   help="lower the checkpoint's detection score threshold (box_score_thresh) to S "
+                        "(default: keep it)")
     p.add_argument("--batch-size", type=int, default=1, metavar="N", help="images per forward pass (default: 1)")
     p.add_argument("--workers", type=int, default=0, metavar="N", help="data-loading workers (default: 0)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)")
@@ -54,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = evaluate_checkpoint(args.checkpoint, args.output, dataset=args.dataset, data=args.data,
                                      split=args.split, device=args.device, batch_size=args.batch_size,
-                                     workers=args.workers, max_images=args.max_images, matching=args.matching)
+                                     workers=args.workers, max_images=args.max_images, matching=args.matching,
+                                     score_threshold=args.score_threshold)
     except USER_ERRORS as e:
         print(f"tvpose eval: error: {e}", file=sys.stderr)
         return 1

@@ -215,11 +215,13 @@ def evaluate_checkpoint(
     workers: int = 0,
     max_images: int | None = None,
     matching: str = "score",
+    score_threshold: float | None = None,
 ) -> dict[str, Any]:
     """Evaluate a checkpoint on a dataset split and write the evaluator's files to ``out_dir``.
 
     ``dataset``, ``data`` and ``split`` default to the checkpoint's training run (its dataset
-    kind, its data folder and its ``val_split``).
+    kind, its data folder and its ``val_split``). ``score_threshold`` lowers the model's detection
+    score threshold (``box_score_thresh``) to it; by default the checkpoint's is kept.
 
     Returns:
         :meth:`PoseEvaluator.compute`'s dict, with ``"files"``.
@@ -228,7 +230,9 @@ def evaluate_checkpoint(
     from torchvision_pose.engine.distributed import resolve_device
 
     dev = resolve_device(device)
-    model, objects, ckpt = load_trained_model(checkpoint, device=dev)
+    if score_threshold is not None and not (isinstance(score_threshold, (int, float)) and 0 <= score_threshold <= 1):
+        raise ValueError(f"score_threshold must be a number in [0, 1], instead got {score_threshold!r}")
+    model, objects, ckpt = load_trained_model(checkpoint, device=dev, score_threshold=score_threshold)
     cfg = ckpt.get("config") or {}
     kind = dataset or cfg.get("dataset") or "bop"
     if kind not in ("bop", "synthetic", "ycbv"):
@@ -249,5 +253,6 @@ def evaluate_checkpoint(
                             max_images=max_images, out_dir=out_dir, matching=matching)
     Path(out_dir, "eval_info.json").write_text(json.dumps({
         "checkpoint": str(checkpoint), "dataset": kind, "data": str(root), "split": split,
+        "score_threshold": float(model.roi_heads.score_thresh),
         "num_images": result.get("num_images"), "step": ckpt.get("step")}, indent=2) + "\n")
     return result
