@@ -131,6 +131,33 @@ def test_resume_of_a_pretrained_backbones_run_needs_no_network(tmp_path, tmp_pat
         assert main(["eval", "--checkpoint", str(out), "--output", str(tmp_path / "e"), "--max-images", "1"]) == 0
 
 
+def test_resume_of_a_checkpoint_file_without_output_continues_in_its_folder(tmp_path, tmp_path_factory,
+                                                                             monkeypatch):
+    # `--resume RUN/checkpoint.pt` alone continues that run, in its folder, not in ./runs/train.
+    import shutil
+
+    run = tmp_path / "copy"
+    shutil.copytree(tiny.tiny_run(tmp_path_factory), run)
+    monkeypatch.chdir(tmp_path)
+    with tiny.one_thread():
+        assert main(["train", "--resume", str(run / "checkpoint.pt"), "--iterations", str(tiny.ITERATIONS)]) == 0
+    assert not (tmp_path / "runs").exists()
+    assert json.loads((run / "summary.json").read_text())["checkpoint"] == str(run / "checkpoint.pt")
+
+
+def test_resume_of_a_finished_checkpoint_into_a_new_folder_writes_the_checkpoint_it_reports(
+        tmp_path, tmp_path_factory, capsys):
+    run = tiny.tiny_run(tmp_path_factory)
+    out = tmp_path / "new"
+    with tiny.one_thread():
+        assert main(["train", "--output", str(out), "--resume", str(run / "checkpoint.pt")]) == 0
+    assert f"checkpoint: {out / 'checkpoint.pt'}" in capsys.readouterr().out
+    copied = load_checkpoint(out / "checkpoint.pt")
+    assert copied["step"] == tiny.ITERATIONS and copied["config"]["output"] == str(out)
+    original = load_checkpoint(run / "checkpoint.pt")
+    assert all(torch.equal(copied["model"][k], v) for k, v in original["model"].items() if torch.is_tensor(v))
+
+
 def test_resume_refuses_changed_options(tmp_path_factory, capsys):
     run = tiny.tiny_run(tmp_path_factory)
     assert main(["train", "--output", str(run), "--resume", "--lr", "0.5"]) == 1

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 from typing import Any
 
 from torchvision_pose.engine.config import TrainConfig, add_config_arguments
@@ -80,7 +81,11 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     cfg = config_from_sources(options, flags)
     if cfg.resume is not None:
         stored = read_checkpoint_config(resolve_resume_path(cfg)) or {}
-        cfg = config_from_sources(stored, options, flags, {"output": cfg.output, "resume": cfg.resume})
+        output = cfg.output
+        if cfg.resume != "last" and "output" not in flags and "output" not in options:
+            # `--resume FILE` alone continues the run in FILE's folder, not in the default one.
+            output = str(Path(cfg.resume).parent)
+        cfg = config_from_sources(stored, options, flags, {"output": output, "resume": cfg.resume})
     return cfg
 
 

@@ -149,8 +149,9 @@ class TrainConfig:
                           choices=AMP_DTYPES, group="optim")
     # ---- run
     output: str = _opt("runs/train", "run folder: config, checkpoint, logs", metavar="DIR")
-    resume: str | None = _opt(None, "continue from OUTPUT/checkpoint.pt (or the given checkpoint) with the "
-                              "same results as an uninterrupted run", metavar="CKPT")
+    resume: str | None = _opt(None, "continue from OUTPUT/checkpoint.pt (or the given checkpoint, in its "
+                              "folder unless --output is given) with the same results as an uninterrupted "
+                              "run", metavar="CKPT")
     device: str = _opt("auto", "device: auto, cpu, cuda or cuda:N (torchrun: one GPU per process)")
     workers: int = _opt(2, "data-loading worker processes", metavar="N")
     seed: int = _opt(0, "seed of the model initialisation, the data order and augmentation")

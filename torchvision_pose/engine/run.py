@@ -348,6 +348,9 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
     if resume is not None and not result.step_times:  # the resumed run was already complete
         result.losses = dict(resume.get("losses") or {})
         result.metrics = dict(resume.get("metrics") or {})
+        if dist.is_main and not checkpoint_path.exists():
+            # Resumed into a new folder: the run's checkpoint is there too, as the summary says.
+            ckpt_io.save_checkpoint({**resume, "config": recorded.to_dict()}, checkpoint_path)
     step_time = result.step_time_record(earlier_step_time)
     mean_step_time = step_time["mean_s"] if step_time else None
     if dist.is_main:
