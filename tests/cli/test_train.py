@@ -183,6 +183,7 @@ def test_init_from_another_architecture_says_what_differs(tmp_path, tmp_path_fac
 
 def test_disk_full_while_saving_keeps_the_previous_checkpoint(tmp_path, tmp_path_factory, monkeypatch, capsys):
     out = tmp_path / "r"
+    data = tiny.data_dir(tmp_path_factory)  # the shared tiny run, saved before saving fails
     real_save = torch.save
     calls = {"n": 0}
 
@@ -194,7 +195,7 @@ def test_disk_full_while_saving_keeps_the_previous_checkpoint(tmp_path, tmp_path
         return real_save(obj, f, *a, **k)
 
     monkeypatch.setattr(ckpt_mod.torch, "save", flaky_save)
-    args = tiny.train_args(out, tiny.data_dir(tmp_path_factory), iterations=4)
+    args = tiny.train_args(out, data, iterations=4)
     with tiny.one_thread():
         assert main([*args, "--val-split", "none"]) == 1
     err = capsys.readouterr().err
@@ -202,6 +203,23 @@ def test_disk_full_while_saving_keeps_the_previous_checkpoint(tmp_path, tmp_path
     monkeypatch.setattr(ckpt_mod.torch, "save", real_save)
     assert load_checkpoint(out / "checkpoint.pt")["step"] == 2
     assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == []
+
+
+def test_resume_removes_what_a_killed_checkpoint_write_left(tmp_path, tmp_path_factory, capsys):
+    # SIGKILL during a save leaves .checkpoint.pt.tmp-<pid> (a whole checkpoint's size); the next
+    # start in that folder removes it, and nothing else that merely looks alike.
+    import shutil
+
+    run = tmp_path / "copy"
+    shutil.copytree(tiny.tiny_run(tmp_path_factory), run)
+    stale = run / ".checkpoint.pt.tmp-4242"
+    stale.write_bytes(b"half a checkpoint")
+    keep = run / ".checkpoint.pt.tmp-notes"
+    keep.write_text("not ours")
+    with tiny.one_thread():
+        assert main(["train", "--output", str(run), "--resume"]) == 0
+    assert not stale.exists() and keep.exists()
+    assert f"removed {stale}, left by a checkpoint write that was interrupted" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -183,6 +183,23 @@ def test_log_csv_clip_and_bf16_autocast(tmp_path):
     assert {r["step"] for r in read_metrics_csv(tmp_path / "metrics.csv")} == {2}
 
 
+def test_a_torn_last_row_of_the_log_is_dropped_on_resume(tmp_path):
+    # A crash (power loss, full disk) in the middle of a row leaves "3,train/loss_po": the resumed
+    # run drops it with a warning instead of failing on it; reading the file names the line.
+    log = RunLog(tmp_path, tensorboard=False)
+    log.scalars(2, {"loss": 0.5}, prefix="train/")
+    log.close()
+    with open(tmp_path / "metrics.csv", "a") as f:
+        f.write("3,train/loss_po")
+    with pytest.raises(ValueError, match=r"metrics.csv: line 3 is not a row 'step,tag,value', instead got "
+                                         r"\['3', 'train/loss_po'\]"):
+        read_metrics_csv(tmp_path / "metrics.csv")
+    with pytest.warns(RuntimeWarning, match=r"dropped 1 malformed row\(s\) \(lines \[3\]\)"):
+        RunLog(tmp_path, start_step=2, tensorboard=False).close()
+    assert read_metrics_csv(tmp_path / "metrics.csv") == [{"step": 2, "tag": "train/loss", "value": 0.5}]
+    assert [p.name for p in tmp_path.iterdir()] == ["metrics.csv"]  # no temporary file left
+
+
 def test_step_time_record_excludes_warm_up_and_merges_an_earlier_part():
     assert FitResult(step=0).step_time_record() is None
     assert FitResult(step=0).step_time_record({"steps": 3, "mean_s": 0.5}) == {"steps": 3, "mean_s": 0.5}

@@ -46,6 +46,7 @@ __all__ = [
     "FORMAT",
     "FORMAT_VERSION",
     "save_checkpoint",
+    "remove_stale_temporaries",
     "load_checkpoint",
     "read_checkpoint_config",
     "make_checkpoint",
@@ -153,6 +154,19 @@ def save_checkpoint(checkpoint: Mapping[str, Any], path: str | os.PathLike) -> P
         raise
     _fsync_dir(path.parent)
     return path
+
+
+def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
+    """Delete what interrupted :func:`save_checkpoint` calls left beside ``path`` (a process
+    killed while writing: ``.{name}.tmp-{pid}``, one checkpoint-sized file per crash); call it
+    when a run starts in that folder, before any write of its own. Returns the files removed."""
+    path = Path(path)
+    removed = []
+    for tmp in path.parent.glob(f".{path.name}.tmp-*"):
+        if tmp.name[len(path.name) + 6:].isdigit() and tmp.is_file():
+            tmp.unlink(missing_ok=True)
+            removed.append(tmp)
+    return removed
 
 
 def _fsync_dir(folder: Path) -> None:

@@ -236,6 +236,8 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
     recorded = cfg.replace(resume=None, data=_absolute(cfg.data), output=_absolute(cfg.output))
     if dist.is_main:
         output.mkdir(parents=True, exist_ok=True)
+        for tmp in ckpt_io.remove_stale_temporaries(output / CHECKPOINT_NAME):
+            _say(dist, f"removed {tmp}, left by a checkpoint write that was interrupted")
         (output / "config.yaml").write_text(config_to_yaml(recorded))
 
     data = build_datasets(cfg, dist)

@@ -44,15 +44,22 @@ class RunLog:
         if not enabled:
             return
         self.folder.mkdir(parents=True, exist_ok=True)
+        rows = []
         if self.csv_path.exists():
-            rows = [r for r in read_metrics_csv(self.csv_path) if int(r["step"]) <= start_step]
-            with open(self.csv_path, "w", newline="") as f:
-                w = csv.writer(f)
-                w.writerow(_FIELDS)
-                w.writerows((r["step"], r["tag"], repr(float(r["value"]))) for r in rows)
-        else:
-            with open(self.csv_path, "w", newline="") as f:
-                csv.writer(f).writerow(_FIELDS)
+            # A crash mid-write can leave a torn last row; it is dropped (with a warning), like every
+            # row logged after the checkpoint the run resumes from.
+            rows, torn = _read_rows(self.csv_path, skip_malformed=True)
+            rows = [r for r in rows if r["step"] <= start_step]
+            if torn:
+                warnings.warn(f"{self.csv_path}: dropped {len(torn)} malformed row(s) (lines {torn[:5]}), "
+                              f"as a crash while writing leaves them", RuntimeWarning, stacklevel=2)
+        # Rewritten through a temporary file: a crash meanwhile leaves the old log, not a truncated one.
+        tmp = self.csv_path.with_name(f".{self.csv_path.name}.tmp-{os.getpid()}")
+        with open(tmp, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(_FIELDS)
+            w.writerows((r["step"], r["tag"], repr(float(r["value"]))) for r in rows)
+        os.replace(tmp, self.csv_path)
         self._file = open(self.csv_path, "a", newline="")
         self._csv = csv.writer(self._file)
         if tensorboard:
@@ -93,9 +100,27 @@ class RunLog:
 
 def read_metrics_csv(path: str | os.PathLike) -> list[dict[str, Any]]:
     """The rows of a run's ``metrics.csv`` as dicts with ``step`` (int), ``tag`` and ``value``
-    (float)."""
+    (float).
+
+    Raises:
+        ValueError: a row that is not ``step,tag,value`` (the message names the file and line).
+    """
+    return _read_rows(Path(path), skip_malformed=False)[0]
+
+
+def _read_rows(path: Path, skip_malformed: bool) -> tuple[list[dict[str, Any]], list[int]]:
+    # The rows, and the line numbers of the malformed ones (skipped, or raised on).
+    rows, bad = [], []
     with open(path, newline="") as f:
-        return [{"step": int(r["step"]), "tag": r["tag"], "value": float(r["value"])} for r in csv.DictReader(f)]
+        for line, r in enumerate(csv.DictReader(f), start=2):
+            try:
+                rows.append({"step": int(r["step"]), "tag": str(r["tag"]), "value": float(r["value"])})
+            except (TypeError, ValueError):
+                if not skip_malformed:
+                    raise ValueError(f"{path}: line {line} is not a row 'step,tag,value', instead got "
+                                     f"{[v for v in r.values() if v is not None]}") from None
+                bad.append(line)
+    return rows, bad
 
 
 class ProgressBar:
