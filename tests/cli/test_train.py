@@ -158,6 +158,22 @@ def test_resume_of_a_finished_checkpoint_into_a_new_folder_writes_the_checkpoint
     assert all(torch.equal(copied["model"][k], v) for k, v in original["model"].items() if torch.is_tensor(v))
 
 
+def test_init_is_recorded_absolute_and_may_be_named_otherwise_on_resume(tmp_path, tmp_path_factory,
+                                                                         monkeypatch):
+    import shutil
+
+    (tmp_path / "base").mkdir()
+    shutil.copy(tiny.tiny_run(tmp_path_factory) / "checkpoint.pt", tmp_path / "base" / "checkpoint.pt")
+    monkeypatch.chdir(tmp_path)
+    args = tiny.train_args(tmp_path / "r", tiny.data_dir(tmp_path_factory), iterations=1)
+    with tiny.one_thread():
+        assert main([*args, "--init", "base/checkpoint.pt"]) == 0
+        recorded = yaml.safe_load((tmp_path / "r" / "config.yaml").read_text())
+        assert recorded["init"] == str(tmp_path / "base" / "checkpoint.pt")  # `--config` works from anywhere
+        assert main(["train", "--output", str(tmp_path / "r"), "--resume",
+                     "--init", str(tmp_path / "base" / "checkpoint.pt")]) == 0
+
+
 def test_resume_refuses_changed_options(tmp_path_factory, capsys):
     run = tiny.tiny_run(tmp_path_factory)
     assert main(["train", "--output", str(run), "--resume", "--lr", "0.5"]) == 1

@@ -257,6 +257,7 @@ class TrainConfig:
 RESUME_SAFE_FIELDS = frozenset({
     "output", "resume", "device", "workers", "log_every", "eval_every", "checkpoint_every",
     "progress", "val_max_images", "data", "ddp_find_unused",
+    "init",  # the starting weights, which a resume replaces by the checkpoint's
 })
 
 

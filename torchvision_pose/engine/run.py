@@ -232,8 +232,10 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
                + (f" ({dist.backend})" if dist.backend else "") + "\n" + config_to_yaml(cfg).rstrip())
     # What config.yaml and the checkpoints record is the run, not how this invocation reached it:
     # without `resume`, `tvpose train --config OUTPUT/config.yaml` repeats the run, resumed or not;
-    # with absolute folders, `tvpose eval` and `export` find its data from any working directory.
-    recorded = cfg.replace(resume=None, data=_absolute(cfg.data), output=_absolute(cfg.output))
+    # with absolute paths, `tvpose eval` and `export` find its data, and the YAML file its --init,
+    # from any working directory.
+    recorded = cfg.replace(resume=None, data=_absolute(cfg.data), output=_absolute(cfg.output),
+                           init=_absolute(cfg.init))
     if dist.is_main:
         output.mkdir(parents=True, exist_ok=True)
         for tmp in ckpt_io.remove_stale_temporaries(output / CHECKPOINT_NAME):
