@@ -29,11 +29,17 @@ def test_no_command_prints_help(capsys):
     (["eval", "--checkpoint", "c.pt", "--output", "e", "--max-images", "-3"], "--max-images", "-3"),
     (["synth", "out", "--demo-objects", "--num-images", "2", "--width", "0"], "--width", "0"),
     (["synth", "out", "--demo-objects", "--num-images", "two"], "--num-images", "'two'"),
+    (["predict", "--checkpoint", "c.pt", "--images", "x", "--output", "p", "--batch-size", "0"], "--batch-size", "0"),
+    (["eval", "--checkpoint", "c.pt", "--output", "e", "--batch-size", "0"], "--batch-size", "0"),
+    (["export", "--checkpoint", "c.pt", "--output", "m.pt", "--image-size", "0", "0"], "--image-size", "0"),
+    (["eval", "--checkpoint", "c.pt", "--output", "e", "--workers", "-1"], "--workers", "-1"),
+    (["demo", "--workers", "-2"], "--workers", "-2"),
 ])
 def test_counts_and_sizes_must_be_positive(argv, option, given, capsys):
     # a usage error naming the option and the value, before anything runs (no empty report, no
-    # error about an intrinsic matrix derived from a zero width)
+    # error about an intrinsic matrix derived from a zero width, no batch of every image)
     with pytest.raises(SystemExit) as e:
         main(argv)
     assert e.value.code == 2
-    assert f"argument {option}: must be a positive integer, instead got {given}" in capsys.readouterr().err
+    kind = "non-negative" if option == "--workers" else "positive"
+    assert f"argument {option}: must be a {kind} integer, instead got {given}" in capsys.readouterr().err

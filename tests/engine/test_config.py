@@ -59,11 +59,29 @@ def test_synthetic_size_and_model_kwargs_from_flags():
         ({"milestones": [0.9, 0.5]}, "milestones must be increasing fractions"),
         ({"dataset": "bop"}, "needs its root folder"),
         ({"lr": 0}, "lr must be > 0"),
+        ({"lr": float("inf")}, r"lr must be a finite number > 0, instead got inf"),
+        ({"gamma": -2}, r"gamma must be in \(0, 1\] \(the factor of each milestone\), instead got -2"),
+        ({"warmup_factor": -3}, r"warmup_factor must be in \(0, 1\], instead got -3"),
+        ({"weight_decay": -1}, r"weight_decay must be a finite number >= 0, instead got -1"),
+        ({"momentum": 1.5}, r"momentum must be in \[0, 1\) \(SGD momentum, AdamW beta1\), instead got 1.5"),
+        ({"clip_grad_norm": float("nan")}, r"clip_grad_norm must be a finite number > 0, instead got nan"),
+        ({"weights_backbone": "ResNet18_Weights.NOPE"},
+         r"weights_backbone must name an entry of ResNet18_Weights \(model posercnn_resnet18_fpn\), "
+         r"such as 'ResNet18_Weights.IMAGENET1K_V1', instead got 'ResNet18_Weights.NOPE'"),
+        ({"model": "posercnn_mobilenet_v3_large_fpn", "weights_backbone": "ResNet18_Weights.IMAGENET1K_V1"},
+         r"weights_backbone must name an entry of MobileNet_V3_Large_Weights"),
+        ({"weights": "COCO_V1"}, r"weights: model posercnn_resnet18_fpn has no torchvision detector weights"),
     ],
 )
 def test_bad_options_name_the_option(mapping, message):
     with pytest.raises((ValueError, TypeError), match=message):
         TrainConfig.from_dict(mapping)
+
+
+def test_weights_names_in_both_forms_are_accepted():
+    cfg = TrainConfig.from_dict({"model": "posercnn_resnet50_fpn", "weights": "COCO_V1",
+                                 "weights_backbone": "ResNet50_Weights.IMAGENET1K_V2"})
+    assert cfg.builder_kwargs()["weights"] == "COCO_V1"
 
 
 def test_to_dict_is_plain_types():

@@ -6,6 +6,8 @@ import argparse
 import sys
 from typing import Any
 
+from torchvision_pose.cli._args import non_negative_int
+
 EXAMPLES = """\
 examples:
   # the full demo (a bounded CPU budget); the report is OUTPUT/report.md
@@ -33,7 +35,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="a smoke-sized run: tiny images, a few iterations")
     p.add_argument("--seed", type=int, default=0, help="seed of the data and the training (default: 0)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)")
-    p.add_argument("--workers", type=int, default=0, metavar="N", help="data-loading workers (default: 0)")
+    p.add_argument("--workers", type=non_negative_int, default=0, metavar="N", help="data-loading workers (default: 0)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     p.set_defaults(func=run)
     return p

@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from torchvision_pose.cli._args import positive_int
+from torchvision_pose.cli._args import non_negative_int, positive_int
 
 EXAMPLES = """\
 examples:
@@ -42,8 +42,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--score-threshold", type=float, default=None, metavar="S",
                    help="lower the checkpoint's detection score threshold (box_score_thresh) to S "
                         "(default: keep it)")
-    p.add_argument("--batch-size", type=int, default=1, metavar="N", help="images per forward pass (default: 1)")
-    p.add_argument("--workers", type=int, default=0, metavar="N", help="data-loading workers (default: 0)")
+    p.add_argument("--batch-size", type=positive_int, default=1, metavar="N", help="images per forward pass (default: 1)")
+    p.add_argument("--workers", type=non_negative_int, default=0, metavar="N", help="data-loading workers (default: 0)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)")
     p.set_defaults(func=run)
     return p

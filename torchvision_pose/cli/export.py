@@ -6,6 +6,8 @@ import argparse
 import sys
 from typing import Any
 
+from torchvision_pose.cli._args import positive_int
+
 EXAMPLES = """\
 examples:
   # TorchScript (scripted where the model scripts, else traced on an example image)
@@ -41,7 +43,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--image", metavar="PATH", help="example image (default: the first test image of the "
                    "checkpoint's dataset, else random noise of --image-size)")
     p.add_argument("--intrinsics", metavar="K", help="intrinsics of --image: 'fx,fy,cx,cy', 9 numbers or a JSON file")
-    p.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"),
+    p.add_argument("--image-size", type=positive_int, nargs=2, metavar=("W", "H"),
                    help="size of the random example image when no image is available")
     p.add_argument("--score-threshold", type=float, metavar="S",
                    help="box score threshold compiled into the export (default: the model's)")

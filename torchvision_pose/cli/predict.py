@@ -6,6 +6,8 @@ import argparse
 import sys
 from typing import Any
 
+from torchvision_pose.cli._args import positive_int
+
 EXAMPLES = """\
 examples:
   # a folder of images, one camera for all (fx,fy,cx,cy or 9 numbers, row-major)
@@ -48,7 +50,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--no-overlays", dest="overlays", action="store_false", help="do not write overlay images")
     p.add_argument("--stride", type=int, default=1, metavar="N", help="use every N-th image or frame (default: 1)")
     p.add_argument("--max-images", type=int, metavar="N", help="stop after N images or frames")
-    p.add_argument("--batch-size", type=int, default=1, metavar="N", help="images per forward pass (default: 1)")
+    p.add_argument("--batch-size", type=positive_int, default=1, metavar="N", help="images per forward pass (default: 1)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)")
     p.set_defaults(func=run)
     return p

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import types
 import typing
 from collections.abc import Iterable, Mapping
@@ -223,8 +224,19 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 0, instead got {getattr(self, name)}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, instead got {self.lr}")
-        if self.clip_grad_norm is not None and not self.clip_grad_norm > 0:
-            raise ValueError(f"clip_grad_norm must be > 0, instead got {self.clip_grad_norm}")
+        for name in ("lr", "clip_grad_norm"):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, instead got {value}")
+        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
+            raise ValueError(f"weight_decay must be a finite number >= 0, instead got {self.weight_decay}")
+        if not 0 <= self.momentum < 1:
+            raise ValueError(f"momentum must be in [0, 1) (SGD momentum, AdamW beta1), instead got {self.momentum}")
+        if not 0 < self.warmup_factor <= 1:
+            raise ValueError(f"warmup_factor must be in (0, 1], instead got {self.warmup_factor}")
+        if not 0 < self.gamma <= 1:
+            raise ValueError(f"gamma must be in (0, 1] (the factor of each milestone), instead got {self.gamma}")
+        self._check_weights()
         if any(not 0 < m < 1 for m in self.milestones) or list(self.milestones) != sorted(self.milestones):
             raise ValueError(f"milestones must be increasing fractions of the run in (0, 1), instead got "
                              f"{self.milestones}")
@@ -233,6 +245,28 @@ class TrainConfig:
                              f"{self.synthetic_size}")
         if self.dataset in ("bop", "ycbv") and not self.data:
             raise ValueError(f"dataset {self.dataset!r} needs its root folder: give data (--data DIR)")
+
+    def _check_weights(self) -> None:
+        # A wrong weights name is a KeyError deep in the builder, after the data is rendered.
+        enums = _WEIGHT_ENUMS.get(self.model)
+        if enums is None:  # an unknown builder: build_model names it
+            return
+        from torchvision import models
+
+        for name, enum_name in (("weights", enums[0]), ("weights_backbone", enums[1])):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if enum_name is None:
+                raise ValueError(f"{name}: model {self.model} has no torchvision detector weights, instead got "
+                                 f"{value!r} (give weights_backbone, or another model)")
+            enum = getattr(models.detection, enum_name, None) or getattr(models, enum_name)
+            try:
+                enum.verify(value)
+            except (KeyError, TypeError, ValueError):
+                example = f"{enum_name}.{next(iter(enum.__members__))}"
+                raise ValueError(f"{name} must name an entry of {enum_name} (model {self.model}), such as "
+                                 f"{example!r}, instead got {value!r}") from None
 
     def builder_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of the model builder this configuration asks for (plain types;
@@ -252,6 +286,14 @@ class TrainConfig:
         kwargs.update(self.model_kwargs)
         return kwargs
 
+
+# The torchvision weights enums of each builder: (detector ``weights``, ``weights_backbone``).
+_WEIGHT_ENUMS = {
+    "posercnn_resnet18_fpn": (None, "ResNet18_Weights"),
+    "posercnn_mobilenet_v3_large_fpn": ("FasterRCNN_MobileNet_V3_Large_FPN_Weights", "MobileNet_V3_Large_Weights"),
+    "posercnn_resnet50_fpn": ("FasterRCNN_ResNet50_FPN_Weights", "ResNet50_Weights"),
+    "posercnn_resnet50_fpn_v2": ("FasterRCNN_ResNet50_FPN_V2_Weights", "ResNet50_Weights"),
+}
 
 # Options that may change when a run is resumed without changing its results up to that point.
 RESUME_SAFE_FIELDS = frozenset({
