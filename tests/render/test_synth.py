@@ -162,6 +162,18 @@ class TestDeterminismAndResume:
         assert (r.num_rendered, r.num_skipped) == (NUM, 0)
         assert len(_json(scene / "scene_gt.json")) == NUM
 
+    def test_resume_with_fewer_images_than_the_split_holds_is_refused(self, dataset, tmp_path):
+        # Asked for fewer images than are there, resuming would keep them all: a training run
+        # given --synthetic-images 2 would train on NUM images while recording 2.
+        root, _ = dataset
+        copy = tmp_path / "ds"
+        shutil.copytree(root, copy)
+        with pytest.raises(ValueError, match=rf"holds {NUM} images in its 'train_pbr' split, more than num_images=2"):
+            generate_bop_dataset(copy, demo_meshes(), **{**SETTINGS, "num_images": 2})
+        assert _files(copy) == _files(root)
+        r = generate_bop_dataset(copy, demo_meshes(), resume=False, **{**SETTINGS, "num_images": 2})
+        assert r.num_rendered == 2
+
     def test_resume_with_other_settings_fails(self, dataset, tmp_path):
         root, _ = dataset
         copy = tmp_path / "ds"

@@ -724,6 +724,14 @@ def generate_bop_dataset(
         )
 
     _check_other_splits(root, split, cfg)
+    if resume:
+        held = sum(len(ids) for ids in _finished(split_dir).values())
+        if held > num_images:
+            raise ValueError(
+                f"{root} holds {held} images in its '{split}' split, more than num_images={num_images}; resuming "
+                f"would keep them all: ask for {held} (or more), regenerate with resume=False (tvpose synth "
+                f"--no-resume), or use another out_dir"
+            )
 
     render_meshes = [RenderMesh.from_trimesh(m) for m in meshes]
     scene_objects = [SceneObject.from_mesh(m) for m in meshes]
