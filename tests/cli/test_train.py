@@ -174,6 +174,23 @@ def test_init_is_recorded_absolute_and_may_be_named_otherwise_on_resume(tmp_path
                      "--init", str(tmp_path / "base" / "checkpoint.pt")]) == 0
 
 
+def test_resume_on_a_training_split_of_another_size_is_refused(tmp_path, tmp_path_factory, capsys):
+    # --data may name the same data elsewhere; other data (here: a run that trained on 5 images,
+    # resumed on the 8 of this folder) changes the data order and schedule.
+    import shutil
+
+    from torchvision_pose.engine.checkpoint import save_checkpoint
+
+    run = tmp_path / "copy"
+    shutil.copytree(tiny.tiny_run(tmp_path_factory), run)
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    assert ckpt["train_images"] == 8
+    save_checkpoint({**ckpt, "train_images": 5}, run / "checkpoint.pt")
+    assert main(["train", "--output", str(run), "--resume"]) == 1
+    err = capsys.readouterr().err
+    assert "its run trained on 5 images of split 'train', the data" in err and "holds 8 there" in err
+
+
 def test_resume_refuses_changed_options(tmp_path_factory, capsys):
     run = tiny.tiny_run(tmp_path_factory)
     assert main(["train", "--output", str(run), "--resume", "--lr", "0.5"]) == 1

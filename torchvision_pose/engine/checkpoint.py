@@ -78,9 +78,11 @@ def make_checkpoint(
     metrics: Mapping[str, Any] | None = None,
     losses: Mapping[str, float] | None = None,
     step_time: Mapping[str, Any] | None = None,
+    train_images: int | None = None,
 ) -> dict[str, Any]:
     """Assemble the checkpoint dict of a model (a ``DistributedDataParallel`` wrapper is
-    unwrapped) and, for training, its optimizer, scheduler, AMP scaler and RNG states.
+    unwrapped) and, for training, its optimizer, scheduler, AMP scaler and RNG states, and the
+    size of the training split (``train_images``; a resume checks it).
 
     Example:
         >>> objs = ObjectSet.from_points([torch.rand(50, 3) * 0.1], names=["cube"], num_points=8)
@@ -114,6 +116,8 @@ def make_checkpoint(
         ckpt["scaler"] = scaler.state_dict()
     if rng is not None:
         ckpt["rng"] = rng
+    if train_images is not None:
+        ckpt["train_images"] = int(train_images)
     return ckpt
 
 

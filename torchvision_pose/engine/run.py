@@ -244,6 +244,14 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
 
     data = build_datasets(cfg, dist)
     objects = data.objects
+    held = resume.get("train_images") if resume is not None else None
+    if held is not None and data.train is not None and len(data.train) != held:  # type: ignore[arg-type]
+        # --data may move (another mount), not change: other images mean another data order.
+        raise IncompatibleCheckpointError(
+            f"--resume from {resume_path}: its run trained on {held} images of split {cfg.split!r}, the data "
+            f"{cfg.data or '(synthetic)'} holds {len(data.train)} there (another dataset), so the result would "  # type: ignore[arg-type]
+            f"not match an uninterrupted run: resume with its data, or start a new run with --init {resume_path}"
+        )
     builder_kwargs = cfg.builder_kwargs()
     for source, ck in ((resume_path, resume), (cfg.init, init)):
         if ck is not None:
@@ -335,7 +343,7 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
             model, builder=cfg.model, builder_kwargs=builder_kwargs, objects=objects,
             config=recorded.to_dict(), step=step, epoch=step // sampler.batches_per_epoch, optimizer=optimizer,
             scheduler=scheduler, scaler=scaler, rng=rng, metrics=state.metrics, losses=state.losses,
-            step_time=state.step_time_record(earlier_step_time),
+            step_time=state.step_time_record(earlier_step_time), train_images=len(data.train),  # type: ignore[arg-type]
         )
         ckpt_io.save_checkpoint(state, checkpoint_path)
         print(f"checkpoint saved: {checkpoint_path} (step {step})", file=sys.stderr, flush=True)
