@@ -309,8 +309,9 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
             ckpt_io.restore_rng_state(rng[dist.rank])
         else:
             warnings.warn(f"the checkpoint holds RNG states of {len(rng)} processes, this run has "
-                          f"{dist.world_size}: the random streams restart, so results will differ from an "
-                          f"uninterrupted run", RuntimeWarning, stacklevel=2)
+                          f"{dist.world_size}: the random streams restart, and the global batch (batch_size x "
+                          f"processes), hence the images each step sees, changes, so results will differ from "
+                          f"an uninterrupted run", RuntimeWarning, stacklevel=2)
         _say(dist, f"resuming from {resume_path} at step {start_step} of {total_steps}")
 
     ddp_model = wrap_ddp(train_model, dist, find_unused_parameters=cfg.ddp_find_unused)
