@@ -30,6 +30,17 @@ def test_help_has_examples(capsys):
     assert "examples:" in out and "--format onnx" in out
 
 
+def test_method_script_fails_naming_the_python_call(tmp_path, tmp_path_factory, capsys):
+    # As docs/export.md says: these models script, but the scripted program cannot be saved.
+    run = tiny.tiny_run(tmp_path_factory)
+    path = tmp_path / "model.pt"
+    with tiny.one_thread():
+        assert main(["export", "--checkpoint", str(run), "--output", str(path), "--method", "script"]) == 1
+    assert "torch.jit.script cannot export the model (saving): Could not export Python function call" in (
+        capsys.readouterr().err)
+    assert not path.exists()
+
+
 @pytest.mark.filterwarnings("ignore:`torch.jit.load` is deprecated:FutureWarning")
 def test_torchscript_gives_the_eager_detections_and_poses(tmp_path, tmp_path_factory, capsys):
     run, eager, samples = _eager_and_inputs(tmp_path_factory)
@@ -38,13 +49,13 @@ def test_torchscript_gives_the_eager_detections_and_poses(tmp_path, tmp_path_fac
         assert main(["export", "--checkpoint", str(run), "--output", str(path)]) == 0
     captured = capsys.readouterr()
     assert "matches eager mode on the example" in captured.out
-    if "exported torchscript (trace)" in captured.out:
-        # scripting is tried first; when it fails, the note says at which stage and where in the source
-        assert "note: torch.jit.script cannot export the model (" in captured.err
-        assert 'File "' in captured.err and '.py", line' in captured.err
-        assert "exported with torch.jit.trace instead, for images of 96x72 pixels" in captured.err
-    else:
-        assert "exported torchscript (script)" in captured.out
+    # Scripting is tried first and fails at saving (the pose decoding and loss stay Python calls,
+    # docs/export.md); the note says at which stage and where in the source.
+    assert "exported torchscript (trace)" in captured.out
+    assert "note: torch.jit.script cannot export the model (saving): Could not export Python function" in (
+        captured.err)
+    assert 'File "' in captured.err and '.py", line' in captured.err
+    assert "exported with torch.jit.trace instead, for images of 96x72 pixels" in captured.err
     with zipfile.ZipFile(path) as z:
         meta = json.loads(z.read(next(n for n in z.namelist() if n.endswith("extra/tvpose.json"))))
     assert meta["outputs"] == list(OUTPUT_NAMES) and meta["label_names"][0] == "bracket"

@@ -10,7 +10,7 @@ from torchvision_pose.cli._args import positive_int
 
 EXAMPLES = """\
 examples:
-  # TorchScript (scripted where the model scripts, else traced on an example image)
+  # TorchScript, traced on an example image (scripting is tried first; see docs/export.md)
   tvpose export --checkpoint runs/synth/checkpoint.pt --output model.pt
 
   # ONNX, traced on one of your images at the size you will run it at

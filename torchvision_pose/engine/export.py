@@ -8,12 +8,14 @@ tensors out::
 (``R_m2c``, ``t_m2c`` in metres, quaternions ``(w, x, y, z)``, as the eager model; labels are
 ``1..C`` of the ObjectSet, whose names travel in the export's metadata).
 
-TorchScript is produced by ``torch.jit.script`` where the model scripts, else by
-``torch.jit.trace`` on an example input (``method="auto"``); ONNX by PyTorch's TorchScript-based
-exporter (tracing, opset 17). A traced export is specific to the example's image size (the resize
-to the model's input size is recorded as constants) but not to its content: the number of
-detections, boxes and poses are computed by the exported graph. Every export is run on the
-example and compared with eager mode before it is reported as done.
+TorchScript is produced by ``torch.jit.script`` where the model scripts to a program that can be
+saved, else by ``torch.jit.trace`` on an example input (``method="auto"``); the PoseRCNN models
+always take the second way, since their pose decoding and loss stay Python calls in a scripted
+model (Kornia code TorchScript cannot compile), which cannot be saved. ONNX comes from PyTorch's
+TorchScript-based exporter (tracing, opset 17). A traced export may be specific to the example's
+image size (the tracer can record size-dependent values of the resize as constants) but not to its
+content: the number of detections, boxes and poses are computed by the exported graph. Every
+export is run on the example and compared with eager mode before it is reported as done.
 """
 
 from __future__ import annotations
