@@ -129,14 +129,13 @@ def test_nonfinite_loss_stops_naming_the_term(tmp_path):
     assert all(torch.isfinite(p).all() for p in model.parameters())  # no update was made with it
 
 
-@pytest.mark.parametrize("clip", [None, 1.0])
-def test_nonfinite_gradient_stops_before_the_update(tmp_path, clip):
-    # Every loss term finite, the gradient NaN: with clipping, clip_grad_norm_ spreads the NaN into
-    # every gradient; the step must not be taken, nor a checkpoint written after it.
+def test_nonfinite_gradient_stops_before_the_update(tmp_path):
+    # Every loss term finite, the gradient NaN: clip_grad_norm_ would spread the NaN into every
+    # gradient; the step must not be taken, nor a checkpoint written after it.
     model, opt, sched, sampler, loader = _setup(nan_grad_at=2)
     saved = []
     with pytest.raises(NonFiniteLossError) as e:
-        fit(model, opt, sched, loader, sampler, total_steps=6, diagnostic_dir=tmp_path, clip_grad_norm=clip,
+        fit(model, opt, sched, loader, sampler, total_steps=6, diagnostic_dir=tmp_path, clip_grad_norm=1.0,
             checkpoint_every=1, on_checkpoint=lambda step, result: saved.append(step), progress=False)
     err = e.value
     assert err.terms == ["gradient"] and err.step == 2 and saved == [1, 2]
@@ -145,6 +144,20 @@ def test_nonfinite_gradient_stops_before_the_update(tmp_path, clip):
     assert "no update was made with it, and the last checkpoint is as it was" in str(err)
     assert torch.load(err.diagnostic, weights_only=True)["nonfinite_terms"] == ["gradient"]
     assert all(torch.isfinite(p).all() for p in model.parameters())
+
+
+def test_unclipped_nonfinite_gradient_is_never_checkpointed_or_evaluated(tmp_path):
+    # Without clipping the norm is not computed: the NaN update is made, and the weights check
+    # before the next evaluation and checkpoint stops the run with the last good ones kept.
+    model, opt, sched, sampler, loader = _setup(nan_grad_at=2)
+    saved, evaluated = [], []
+    with pytest.raises(NonFiniteLossError) as e:
+        fit(model, opt, sched, loader, sampler, total_steps=6, checkpoint_every=1, eval_every=1,
+            on_evaluate=lambda step: evaluated.append(step) or {},
+            on_checkpoint=lambda step, result: saved.append(step), progress=False)
+    assert e.value.terms == ["parameters"] and e.value.step == 3
+    assert saved == [1, 2] and evaluated == [1, 2]
+    assert "neither an evaluation nor the checkpoint of this step was made" in str(e.value)
 
 
 def test_nonfinite_weights_are_not_checkpointed(tmp_path):
@@ -163,7 +176,7 @@ def test_nonfinite_weights_are_not_checkpointed(tmp_path):
             on_checkpoint=lambda step, result: saved.append(step), progress=False)
     assert saved == [] and e.value.terms == ["parameters"] and e.value.step == 1
     assert "parameters became non-finite at step 1 (lin.weight" in str(e.value)
-    assert "the checkpoint of this step was not written; the last one is as it was" in str(e.value)
+    assert "the last checkpoint is as it was" in str(e.value)
 
 
 def test_log_csv_clip_and_bf16_autocast(tmp_path):

@@ -222,20 +222,21 @@ def train_step(
     else:
         total.backward()
     grad_norm = None
-    params = [p for g in optimizer.param_groups for p in g["params"] if p.grad is not None]
     if clip_grad_norm is not None:
         if scaler is not None:
             scaler.unscale_(optimizer)
+        params = [p for g in optimizer.param_groups for p in g["params"] if p.grad is not None]
         grad_norm = float(torch.nn.utils.clip_grad_norm_(params, clip_grad_norm))
-    elif scaler is None and params:
-        grad_norm = float(torch.nn.utils.get_total_norm([p.grad for p in params]))
-    if scaler is None and grad_norm is not None and not math.isfinite(grad_norm):
-        # Finite losses, a NaN/inf gradient (a backward overflow, a bad custom op): stepping would
-        # write it into every weight (clipping spreads it to every gradient). The gradients are
-        # all-reduced, so every rank sees the same norm and stops alike. (A GradScaler skips such
-        # steps itself and lowers its scale: that is how float16 training goes on.)
-        optimizer.zero_grad(set_to_none=True)
-        return StepResult(losses, ["gradient"], ["gradient"], grad_norm)
+        if scaler is None and not math.isfinite(grad_norm):
+            # Finite losses, a NaN/inf gradient (a backward overflow, a bad custom op): clipping
+            # would spread it into every gradient and the step into every weight. The gradients
+            # are all-reduced, so every rank sees the same norm and stops alike. (A GradScaler
+            # skips such steps itself and lowers its scale: that is how float16 training goes on.)
+            # Without clipping the norm is not computed (it would cost a second device sync per
+            # step); weights that a bad gradient made non-finite are caught before the next
+            # evaluation or checkpoint (fit), or by the next step's loss.
+            optimizer.zero_grad(set_to_none=True)
+            return StepResult(losses, ["gradient"], ["gradient"], grad_norm)
     if scaler is not None:
         scaler.step(optimizer)
         scaler.update()
@@ -245,14 +246,14 @@ def train_step(
 
 
 def _check_finite_parameters(model: nn.Module, step: int, lr: float) -> None:
-    """Refuse to checkpoint weights that overflowed (finite losses and gradients, too large a
-    step): the last good checkpoint must stay the one a resume starts from."""
+    """Refuse to evaluate or checkpoint weights that became non-finite (too large a step, or a
+    NaN gradient unclipped): the last good checkpoint and evaluation must stay what they were."""
     bad = [name for name, p in model.named_parameters() if not bool(torch.isfinite(p.detach()).all())]
     if bad:
         shown = ", ".join(bad[:3]) + (f" and {len(bad) - 3} more" if len(bad) > 3 else "")
         raise NonFiniteLossError(
-            f"the model's parameters became non-finite at step {step} ({shown}; lr {lr:.3g}): the checkpoint "
-            f"of this step was not written; the last one is as it was",
+            f"the model's parameters became non-finite at step {step} ({shown}; lr {lr:.3g}): neither an "
+            f"evaluation nor the checkpoint of this step was made; the last checkpoint is as it was",
             terms=["parameters"], step=step, diagnostic=None,
         )
 
@@ -399,14 +400,17 @@ def fit(
                         scalars["grad_norm"] = out.grad_norm
                     log.scalars(step, scalars, prefix="train/")
                 final = step >= total_steps
-                if on_evaluate is not None and (final or (eval_every and step % eval_every == 0)):
-                    result.metrics = on_evaluate(step)
+                evaluate = on_evaluate is not None and (final or bool(eval_every and step % eval_every == 0))
+                save = on_checkpoint is not None and (final or bool(checkpoint_every and step % checkpoint_every == 0))
+                if evaluate or save:
+                    _check_finite_parameters(model, step, lr)
+                if evaluate:
+                    result.metrics = on_evaluate(step)  # type: ignore[misc]
                     model.train()
                     if result.metrics:
                         bar.write(f"step {step}: " + ", ".join(f"{k} {v:.4g}" for k, v in result.metrics.items()))
-                if on_checkpoint is not None and (final or (checkpoint_every and step % checkpoint_every == 0)):
-                    _check_finite_parameters(model, step, lr)
-                    on_checkpoint(step, result)
+                if save:
+                    on_checkpoint(step, result)  # type: ignore[misc]
                 t_last = time.perf_counter()  # evaluation and checkpoints are not step time
                 if final:
                     break
