@@ -112,7 +112,7 @@ def test_resume_of_another_runs_checkpoint_into_a_run_folder_is_refused(tmp_path
 def test_resume_of_a_pretrained_backbones_run_needs_no_network(tmp_path, tmp_path_factory, monkeypatch):
     # The run started from ImageNet weights (their download stood in for here); resuming it on
     # an offline machine rebuilds that architecture and loads the checkpoint, downloading nothing.
-    import torch.hub
+    import torchvision.models._api
 
     from torchvision_pose.engine.builders import skip_weight_downloads
 
@@ -125,7 +125,8 @@ def test_resume_of_a_pretrained_backbones_run_needs_no_network(tmp_path, tmp_pat
     def refuse(*a, **k):
         raise AssertionError("resuming must not download weights")
 
-    monkeypatch.setattr(torch.hub, "load_state_dict_from_url", refuse)
+    # WeightsEnum.get_state_dict calls the name torchvision.models._api imported, not torch.hub's.
+    monkeypatch.setattr(torchvision.models._api, "load_state_dict_from_url", refuse)
     with tiny.one_thread():
         assert main(["train", "--output", str(out), "--resume"]) == 0
         assert main(["eval", "--checkpoint", str(out), "--output", str(tmp_path / "e"), "--max-images", "1"]) == 0

@@ -43,12 +43,13 @@ def test_weights_of_another_shape_are_listed():
 
 
 def _no_network(monkeypatch):
-    import torch.hub
+    # WeightsEnum.get_state_dict calls the name torchvision.models._api imported, not torch.hub's.
+    import torchvision.models._api as api
 
     def refuse(*args, **kwargs):
         raise AssertionError("a rebuild from a checkpoint must not download weights")
 
-    monkeypatch.setattr(torch.hub, "load_state_dict_from_url", refuse)
+    monkeypatch.setattr(api, "load_state_dict_from_url", refuse)
 
 
 def test_a_pretrained_backbones_checkpoint_is_rebuilt_offline_with_its_frozen_norms(monkeypatch):
@@ -58,13 +59,13 @@ def test_a_pretrained_backbones_checkpoint_is_rebuilt_offline_with_its_frozen_no
 
     from torchvision_pose.engine.builders import skip_weight_downloads
 
+    _no_network(monkeypatch)
     kw = {**KW, "weights_backbone": "ResNet18_Weights.IMAGENET1K_V1"}
     torch.manual_seed(0)
     with skip_weight_downloads():  # stands for the download of the original run
         model = build_model("posercnn_resnet18_fpn", _objects(), kw).eval()
     assert any(isinstance(m, FrozenBatchNorm2d) for m in model.modules())
     ckpt = make_checkpoint(model, builder="posercnn_resnet18_fpn", builder_kwargs=kw, objects=_objects())
-    _no_network(monkeypatch)
     again = model_from_checkpoint(ckpt)
     assert [type(m) for m in again.modules()] == [type(m) for m in model.modules()]
     assert [p.requires_grad for p in again.parameters()] == [p.requires_grad for p in model.parameters()]
@@ -72,6 +73,59 @@ def test_a_pretrained_backbones_checkpoint_is_rebuilt_offline_with_its_frozen_no
     with torch.no_grad():
         a, b = model([image], intrinsics=K)[0], again([image], intrinsics=K)[0]
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.parametrize("builder, weights", [
+    ("posercnn_mobilenet_v3_large_fpn", {"weights_backbone": "MobileNet_V3_Large_Weights.IMAGENET1K_V1"}),
+    ("posercnn_mobilenet_v3_large_fpn", {"weights": "COCO_V1"}),
+    ("posercnn_resnet50_fpn", {"weights": "COCO_V1"}),
+    ("posercnn_resnet50_fpn_v2", {"weights": "COCO_V1"}),
+])
+def test_every_builders_pretrained_architecture_is_rebuilt_offline(monkeypatch, builder, weights):
+    _no_network(monkeypatch)
+    from torchvision_pose.engine.builders import rebuild_model
+
+    objs = _objects()
+    with pytest.raises(AssertionError, match="must not download"):
+        build_model(builder, objs, weights)  # the plain build would download
+    model = rebuild_model(builder, objs, weights)
+    plain = build_model(builder, objs)  # no weights: another architecture where torchvision's differs
+    norms = {type(m).__name__ for m in model.backbone.modules() if "BatchNorm" in type(m).__name__}
+    eps = {m.eps for m in model.backbone.modules() if type(m).__name__ == "FrozenBatchNorm2d"}
+    if builder == "posercnn_resnet50_fpn_v2":  # torchvision's v2 keeps BatchNorm2d, pretrained or not
+        assert norms == {"BatchNorm2d"}
+    else:
+        assert norms == {"FrozenBatchNorm2d"} and "BatchNorm2d" in {type(m).__name__ for m in plain.backbone.modules()}
+    if builder == "posercnn_resnet50_fpn":
+        assert eps == {0.0}  # torchvision's overwrite_eps for COCO_V1
+    trainable = sum(p.requires_grad for p in model.backbone.parameters())
+    assert trainable < sum(p.requires_grad for p in plain.backbone.parameters())  # 3 stages, not all
+
+
+def test_skip_weight_downloads_acts_in_its_own_thread_only(monkeypatch):
+    import threading
+
+    from torchvision.models import ResNet18_Weights
+
+    from torchvision_pose.engine.builders import skip_weight_downloads
+
+    _no_network(monkeypatch)
+    inside, outside = threading.Event(), {}
+
+    def other_thread():
+        inside.wait(10)
+        try:
+            ResNet18_Weights.IMAGENET1K_V1.get_state_dict()
+        except AssertionError as e:  # it went for the real download
+            outside["error"] = str(e)
+
+    t = threading.Thread(target=other_thread)
+    t.start()
+    with skip_weight_downloads():
+        assert ResNet18_Weights.IMAGENET1K_V1.get_state_dict() == {}  # the placeholder, here
+        inside.set()
+        t.join(10)
+    assert outside["error"] == "a rebuild from a checkpoint must not download weights"
 
 
 def test_skip_weight_downloads_restores_loading():
@@ -82,6 +136,9 @@ def test_skip_weight_downloads_restores_loading():
     before = (WeightsEnum.get_state_dict, torch.nn.Module.load_state_dict)
     with pytest.raises(RuntimeError, match="inside"):
         with skip_weight_downloads():
+            with skip_weight_downloads():  # nested
+                pass
+            assert WeightsEnum.get_state_dict is not before[0]
             raise RuntimeError("inside")
     assert (WeightsEnum.get_state_dict, torch.nn.Module.load_state_dict) == before
     m = torch.nn.Linear(2, 2)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import threading
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -61,23 +62,29 @@ class _NotDownloaded(dict):
     """Stands for pretrained weights that a rebuild does not fetch (a checkpoint replaces them)."""
 
 
-@contextlib.contextmanager
-def skip_weight_downloads() -> Iterator[None]:
-    """Build models as if their torchvision weights (``weights``, ``weights_backbone``) had been
-    loaded, without fetching them: the architecture is the pretrained one (``FrozenBatchNorm2d``,
-    the frozen early stages, COCO's ``eps``), the weights stay at their initialisation.
+# skip_weight_downloads: the threads inside the block (a thread-local depth), and how many are;
+# the patches are installed while any thread is inside and act only for those threads.
+_SKIPPING = threading.local()
+_PATCH_LOCK = threading.Lock()
+_patch_users = 0
+_patches: list[Any] = []
 
-    For rebuilding a model whose checkpoint holds all of its weights (a resume, an ``--init``,
-    an evaluation), on a machine that may be offline. Building without the weights instead would
-    give another architecture (``BatchNorm2d``, every stage trainable). Inside the block,
-    ``WeightsEnum.get_state_dict`` returns a placeholder that ``load_state_dict`` skips; both
-    are restored on leaving it (the patch is process-wide: do not load other weights meanwhile).
-    """
+
+def _skipping() -> bool:
+    return getattr(_SKIPPING, "depth", 0) > 0
+
+
+def _install_patches() -> list[Any]:
     from torchvision.models._api import WeightsEnum
 
     from torchvision_pose.models import pose_rcnn
 
+    get_state_dict = WeightsEnum.get_state_dict
     load = nn.Module.load_state_dict
+    load_detector = pose_rcnn._load_detector_weights
+
+    def get_state_dict_unless_skipping(self: Any, *args: Any, **kwargs: Any) -> Mapping[str, Any]:
+        return _NotDownloaded() if _skipping() else get_state_dict(self, *args, **kwargs)
 
     def load_unless_placeholder(module: nn.Module, state_dict: Mapping[str, Any], *args: Any, **kwargs: Any):
         if isinstance(state_dict, _NotDownloaded):
@@ -88,11 +95,44 @@ def skip_weight_downloads() -> Iterator[None]:
         if not isinstance(state_dict, _NotDownloaded):
             load_detector(model, state_dict, *args)
 
-    load_detector = pose_rcnn._load_detector_weights
-    with mock.patch.object(WeightsEnum, "get_state_dict", lambda self, *a, **k: _NotDownloaded()), \
-            mock.patch.object(nn.Module, "load_state_dict", load_unless_placeholder), \
-            mock.patch.object(pose_rcnn, "_load_detector_weights", detector_weights_unless_placeholder):
+    patches = [mock.patch.object(WeightsEnum, "get_state_dict", get_state_dict_unless_skipping),
+               mock.patch.object(nn.Module, "load_state_dict", load_unless_placeholder),
+               mock.patch.object(pose_rcnn, "_load_detector_weights", detector_weights_unless_placeholder)]
+    for patch in patches:
+        patch.start()
+    return patches
+
+
+@contextlib.contextmanager
+def skip_weight_downloads() -> Iterator[None]:
+    """Build models as if their torchvision weights (``weights``, ``weights_backbone``) had been
+    loaded, without fetching them: the architecture is the pretrained one (``FrozenBatchNorm2d``,
+    the frozen early stages, COCO's ``eps``), the weights stay at their initialisation.
+
+    For rebuilding a model whose checkpoint holds all of its weights (a resume, an ``--init``,
+    an evaluation), on a machine that may be offline. Building without the weights instead would
+    give another architecture (``BatchNorm2d``, every stage trainable). Inside the block,
+    ``WeightsEnum.get_state_dict`` returns a placeholder that ``load_state_dict`` skips. Only the
+    calling thread is affected (other threads load weights as usual meanwhile), and everything is
+    restored on leaving the block, also on an exception.
+    """
+    global _patch_users, _patches
+    with _PATCH_LOCK:
+        if _patch_users == 0:
+            _patches = _install_patches()
+        _patch_users += 1
+    depth = getattr(_SKIPPING, "depth", 0)
+    _SKIPPING.depth = depth + 1
+    try:
         yield
+    finally:
+        _SKIPPING.depth = depth
+        with _PATCH_LOCK:
+            _patch_users -= 1
+            if _patch_users == 0:
+                for patch in reversed(_patches):
+                    patch.stop()
+                _patches = []
 
 
 def rebuild_model(name: str, objects: ObjectSet, kwargs: Mapping[str, Any] | None = None) -> nn.Module:
