@@ -61,7 +61,7 @@ def test_synthetic_size_and_model_kwargs_from_flags():
         ({"lr": 0}, "lr must be > 0"),
         ({"lr": float("inf")}, r"lr must be a finite number > 0, instead got inf"),
         ({"gamma": -2}, r"gamma must be in \(0, 1\] \(the factor of each milestone\), instead got -2"),
-        ({"warmup_factor": -3}, r"warmup_factor must be in \(0, 1\], instead got -3"),
+        ({"warmup_factor": -3}, r"warmup_factor must be in \[0, 1\], instead got -3"),
         ({"weight_decay": -1}, r"weight_decay must be a finite number >= 0, instead got -1"),
         ({"momentum": 1.5}, r"momentum must be in \[0, 1\) \(SGD momentum, AdamW beta1\), instead got 1.5"),
         ({"clip_grad_norm": float("nan")}, r"clip_grad_norm must be a finite number > 0, instead got nan"),
@@ -76,6 +76,10 @@ def test_synthetic_size_and_model_kwargs_from_flags():
 def test_bad_options_name_the_option(mapping, message):
     with pytest.raises((ValueError, TypeError), match=message):
         TrainConfig.from_dict(mapping)
+
+
+def test_a_warm_up_from_zero_is_accepted():
+    assert TrainConfig.from_dict({"warmup_factor": 0}).warmup_factor == 0  # as runs recorded it
 
 
 def test_weights_names_in_both_forms_are_accepted():

@@ -476,6 +476,16 @@ class TestDirectBadInput:
         R, _ = coder.decode(rot * 1e3, trans, boxes, K, size)
         assert torch.linalg.det(R).item() == pytest.approx(1.0, abs=1e-12)  # just above the floor: a rotation
 
+    def test_small_float32_codes_decode(self):
+        # Only the 1e-12 floor of the normalizations limits a code's size, not float32's epsilon.
+        K = make_K(dtype=torch.float32)
+        boxes = torch.tensor([[100.0, 100.0, 200.0, 180.0]])
+        code = torch.tensor([[1.0, 0.2, 0.0, 0.0, 0.9, 0.3]])
+        coder = PoseCoder("6d")
+        R, _ = coder.decode(code, torch.zeros(1, 3), boxes, K, torch.tensor([0.1]))
+        R_small, _ = coder.decode(code * 1e-8, torch.zeros(1, 3), boxes, K, torch.tensor([0.1]))
+        torch.testing.assert_close(R_small, R)
+
     def test_zero_quaternion(self):
         K = make_K(dtype=torch.float32)
         boxes = torch.tensor([[100.0, 100.0, 200.0, 180.0]])

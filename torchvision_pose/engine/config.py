@@ -232,8 +232,8 @@ class TrainConfig:
             raise ValueError(f"weight_decay must be a finite number >= 0, instead got {self.weight_decay}")
         if not 0 <= self.momentum < 1:
             raise ValueError(f"momentum must be in [0, 1) (SGD momentum, AdamW beta1), instead got {self.momentum}")
-        if not 0 < self.warmup_factor <= 1:
-            raise ValueError(f"warmup_factor must be in (0, 1], instead got {self.warmup_factor}")
+        if not 0 <= self.warmup_factor <= 1:
+            raise ValueError(f"warmup_factor must be in [0, 1], instead got {self.warmup_factor}")
         if not 0 < self.gamma <= 1:
             raise ValueError(f"gamma must be in (0, 1] (the factor of each milestone), instead got {self.gamma}")
         self._check_weights()

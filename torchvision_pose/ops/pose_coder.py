@@ -111,12 +111,13 @@ def _check_rotation_code(rot_code: Tensor, rotation_repr: str) -> None:
     """Reject codes that normalize to no rotation (a zero quaternion, parallel 6D columns).
 
     The normalizations floor a norm at ``_NORMALIZE_FLOOR`` (Kornia's and ``F.normalize``'s 1e-12):
-    below it a float64 code would decode to a matrix that is no rotation, so the threshold is the
-    larger of that floor and the dtype's epsilon.
+    below it a code would decode to a matrix that is no rotation, so that floor (or the dtype's
+    smallest normal number, if larger: float16) is the absolute threshold; the dtype's epsilon
+    only bounds how parallel the two 6D columns may be.
     """
     if not rot_code.numel():
         return
-    floor = max(torch.finfo(rot_code.dtype).eps, _NORMALIZE_FLOOR)
+    floor = max(torch.finfo(rot_code.dtype).tiny, _NORMALIZE_FLOOR)
     if rotation_repr == "quat":
         norm = torch.linalg.vector_norm(rot_code, dim=-1)
         bad = norm <= floor
