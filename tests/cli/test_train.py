@@ -187,9 +187,31 @@ def test_resume_on_a_training_split_of_another_size_is_refused(tmp_path, tmp_pat
     ckpt = load_checkpoint(run / "checkpoint.pt")
     assert ckpt["train_images"] == 8
     save_checkpoint({**ckpt, "train_images": 5}, run / "checkpoint.pt")
+    (run / "config.yaml").write_text("# as it was\n")
     assert main(["train", "--output", str(run), "--resume"]) == 1
     err = capsys.readouterr().err
     assert "its run trained on 5 images of split 'train', the data" in err and "holds 8 there" in err
+    assert (run / "config.yaml").read_text() == "# as it was\n"  # a refused resume changes nothing
+
+
+def test_validation_uses_the_datasets_symmetries_at_bops_sampling(tmp_path, tmp_path_factory, monkeypatch):
+    # As tvpose eval does: the val/ metrics of a run and tvpose eval on its checkpoint agree.
+    import torchvision_pose.metrics as metrics
+
+    seen = []
+    original = metrics.PoseEvaluator.__init__
+
+    def spy(self, objects, **kwargs):
+        seen.append(objects)
+        original(self, objects, **kwargs)
+
+    monkeypatch.setattr(metrics.PoseEvaluator, "__init__", spy)
+    args = tiny.train_args(tmp_path / "r", tiny.data_dir(tmp_path_factory), iterations=1)
+    with tiny.one_thread():
+        assert main([*args, "--val-max-images", "1"]) == 0
+    can = seen[0].names.index("can")
+    assert int(seen[0].num_symmetries[can]) == 315
+    assert int(load_checkpoint(tmp_path / "r" / "checkpoint.pt")["objects"]["num_symmetries"][can]) == 36
 
 
 def test_resume_refuses_changed_options(tmp_path_factory, capsys):

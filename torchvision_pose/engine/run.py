@@ -47,7 +47,7 @@ from torchvision_pose.engine.distributed import (
     wrap_ddp,
 )
 from torchvision_pose.engine.errors import CheckpointError, IncompatibleCheckpointError
-from torchvision_pose.engine.evaluate import evaluate_model, scalar_metrics
+from torchvision_pose.engine.evaluate import dataset_models, evaluate_model, scalar_metrics, with_dataset_symmetries
 from torchvision_pose.engine.run_log import RunLog
 from torchvision_pose.engine.trainer import (
     build_lr_scheduler,
@@ -240,7 +240,6 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
         output.mkdir(parents=True, exist_ok=True)
         for tmp in ckpt_io.remove_stale_temporaries(output / CHECKPOINT_NAME):
             _say(dist, f"removed {tmp}, left by a checkpoint write that was interrupted")
-        (output / "config.yaml").write_text(config_to_yaml(recorded))
 
     data = build_datasets(cfg, dist)
     objects = data.objects
@@ -257,6 +256,14 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
         if ck is not None:
             ckpt_io.check_compatible(ck, builder=cfg.model, builder_kwargs=builder_kwargs, objects=objects,
                                      source=f"checkpoint {source}")
+    if dist.is_main:  # written once the run is accepted: a refused resume leaves the folder as it was
+        (output / "config.yaml").write_text(config_to_yaml(recorded))
+    # Validation errors use the dataset's own symmetries at the BOP toolkit's sampling, as
+    # `tvpose eval` does (the model's may be coarser, for its loss).
+    eval_objects = objects
+    if data.val is not None and cfg.dataset != "ycbv":
+        own = dataset_models(cfg.dataset, cfg.data or Path(cfg.output) / "data")
+        eval_objects = with_dataset_symmetries(objects, own) if own is not None else objects
 
     # Same initial weights on every rank (DDP also broadcasts rank 0's), then per-rank streams.
     _seed_everything(cfg.seed)
@@ -327,7 +334,7 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
     def on_evaluate(step: int) -> dict[str, float]:
         if data.val is None:
             return {}
-        result = evaluate_model(eval_model, data.val, objects, device=dist.device, dist=dist,
+        result = evaluate_model(eval_model, data.val, eval_objects, device=dist.device, dist=dist,
                                 max_images=cfg.val_max_images, out_dir=output / "eval", amp_dtype=amp_dtype,
                                 workers=min(cfg.workers, 2), seed=cfg.seed)
         metrics = scalar_metrics(result)
