@@ -133,7 +133,7 @@ def test_resume_of_a_pretrained_backbones_run_needs_no_network(tmp_path, tmp_pat
 
 
 def test_resume_of_a_checkpoint_file_without_output_continues_in_its_folder(tmp_path, tmp_path_factory,
-                                                                             monkeypatch):
+                                                                             monkeypatch, capsys):
     # `--resume RUN/checkpoint.pt` alone continues that run, in its folder, not in ./runs/train.
     import shutil
 
@@ -144,6 +144,7 @@ def test_resume_of_a_checkpoint_file_without_output_continues_in_its_folder(tmp_
         assert main(["train", "--resume", str(run / "checkpoint.pt"), "--iterations", str(tiny.ITERATIONS)]) == 0
     assert not (tmp_path / "runs").exists()
     assert json.loads((run / "summary.json").read_text())["checkpoint"] == str(run / "checkpoint.pt")
+    assert f"continuing in {run}, the folder of {run / 'checkpoint.pt'}" in capsys.readouterr().err
 
 
 def test_resume_of_a_finished_checkpoint_into_a_new_folder_writes_the_checkpoint_it_reports(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -85,6 +86,9 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         if cfg.resume != "last" and "output" not in flags and "output" not in options:
             # `--resume FILE` alone continues the run in FILE's folder, not in the default one.
             output = str(Path(cfg.resume).parent)
+            if os.environ.get("RANK", "0") == "0":
+                print(f"tvpose train: continuing in {output}, the folder of {cfg.resume} (give --output for "
+                      f"another)", file=sys.stderr)
         cfg = config_from_sources(stored, options, flags, {"output": output, "resume": cfg.resume})
     return cfg
 
