@@ -233,6 +233,56 @@ class TestOtherInputs:
         np.testing.assert_array_equal(rgb[0, 0], [10, 200, 30])  # BGR on disk, as written
 
 
+class TestEdgeCases:
+    @pytest.mark.filterwarnings("ignore:invalid value encountered in divide:RuntimeWarning")  # trimesh, a sheet
+    def test_a_flat_mesh_renders_with_the_full_sampler_and_is_refused_on_a_table(self, tmp_path):
+        # trimesh's stable-pose search never returns for a mesh without volume (its centre of
+        # mass is NaN): the full sampler needs no resting poses; the tabletop one says why not.
+        import faulthandler
+
+        faulthandler.dump_traceback_later(60, exit=True)  # a hang fails the run instead of blocking it
+        try:
+            sheet = trimesh.Trimesh([[-.05, -.03, 0], [.05, -.03, 0], [.05, .03, 0], [-.05, .03, 0]],
+                                    [[0, 1, 2], [0, 2, 3]])
+            meshes = [trimesh.creation.box((0.09, 0.06, 0.03)), sheet]
+            kw = {**SETTINGS, "num_images": 1, "objects_per_image": (2, 2), "backend": "raycast"}
+            assert generate_bop_dataset(tmp_path / "full", meshes, sampler="full", **kw).num_rendered == 1
+            with pytest.raises(ValueError, match=r"mesh 'obj_000002' has no volume, so no resting pose on a table"):
+                generate_bop_dataset(tmp_path / "table", meshes, sampler="tabletop", **kw)
+        finally:
+            faulthandler.cancel_dump_traceback_later()
+
+    def test_sampler_options_as_tuples_and_numpy_numbers_resume(self, tmp_path):
+        kw = {**SETTINGS, "num_images": 1, "sampler_options": {"elevation_deg": (30.0, 60.0),
+                                                                 "max_tilt_deg": np.int64(5)}}
+        assert generate_bop_dataset(tmp_path / "d", demo_meshes(["can"]), **kw).num_rendered == 1
+        r = generate_bop_dataset(tmp_path / "d", demo_meshes(["can"]), **{**kw, "num_images": 2})
+        assert (r.num_rendered, r.num_skipped) == (1, 1)
+        with pytest.raises(ValueError, match=r"sampler_options must be a mapping of option names to JSON values "
+                                             r"\(numbers, strings, lists\), instead got .*object"):
+            generate_bop_dataset(tmp_path / "e", demo_meshes(["can"]), **{**kw, "sampler_options": {"x": object()}})
+        assert not (tmp_path / "e").exists()
+
+    def test_depth_beyond_the_png_range_is_no_measurement_in_the_gt_info_too(self, tmp_path):
+        # depth_scale 0.01: the PNG holds at most 655 mm, the objects are farther: the depth files
+        # are 0 there, and BOP's calc_gt_info (which reads them) finds no valid pixel.
+        kw = {**SETTINGS, "num_images": 1, "depth_scale": 0.01}
+        with pytest.warns(RuntimeWarning, match=r"beyond the depth PNG's range \(655.35 mm at depth_scale 0.01\)"):
+            r = generate_bop_dataset(tmp_path / "d", demo_meshes(), **kw)
+        depth = cv2.imread(str(r.split_dir / "000000" / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED)
+        info = _json(r.split_dir / "000000" / "scene_gt_info.json")["0"]
+        for k, inst in enumerate(info):
+            mask = cv2.imread(str(r.split_dir / "000000" / "mask" / f"000000_{k:06d}.png"), cv2.IMREAD_UNCHANGED) > 0
+            assert inst["px_count_valid"] == int((depth[mask] > 0).sum())
+
+    def test_a_skewed_camera_is_refused(self, tmp_path):
+        # BOP's camera.json has no skew and its renderers ignore K[0, 1].
+        K_skew = np.array(K, dtype=np.float64)
+        K_skew[0, 1] = 20.0
+        with pytest.raises(ValueError, match=r"K must have no skew \(K\[0, 1\] = 0\) for a BOP dataset"):
+            generate_bop_dataset(tmp_path / "x", demo_meshes(["can"]), **{**SETTINGS, "K": K_skew})
+
+
 class TestBadInput:
     def test_unit_missing_for_folder(self, tmp_path, dataset):
         root, _ = dataset

@@ -193,6 +193,16 @@ def rest_rotations(
         if len(R) == 0:
             raise ValueError(f"mesh {mesh.metadata.get('name')!r}: metadata rest_rotations is empty")
         return R, np.full(len(R), 1.0 / len(R))
+    # A mesh without volume (a sheet) has no centre of mass (NaN), and trimesh's stable-pose
+    # search then never returns: refuse it by name instead.
+    try:
+        with np.errstate(invalid="ignore", divide="ignore"):  # trimesh divides by the zero volume
+            flat = not (np.isfinite(mesh.center_mass).all() and mesh.convex_hull.volume > 0)
+    except Exception:  # qhull: no 3D hull of coplanar points
+        flat = True
+    if flat:
+        raise ValueError(f"mesh {mesh.metadata.get('name')!r} has no volume, so no resting pose on a table: give "
+                         f"its metadata['rest_rotations'], or use the 'full' sampler")
     transforms, probs = trimesh.poses.compute_stable_poses(mesh)
     probs = np.asarray(probs, dtype=np.float64)
     order = np.argsort(-probs, kind="stable")[:max_poses]
@@ -210,25 +220,27 @@ class SceneObject:
         name: the object's name.
         hull: ``(H, 3)`` convex-hull vertices, model frame, metres.
         diameter: metres.
-        rest_R: ``(S, 3, 3)`` rest rotations (:func:`rest_rotations`), ``rest_w`` ``(S,)`` weights.
+        rest_R: ``(S, 3, 3)`` rest rotations (:func:`rest_rotations`), ``rest_w`` ``(S,)`` weights;
+            ``None`` when not computed (``rest_poses=False``: the ``full`` sampler needs none).
     """
 
     name: str
     hull: np.ndarray
     diameter: float
-    rest_R: np.ndarray
-    rest_w: np.ndarray
+    rest_R: np.ndarray | None
+    rest_w: np.ndarray | None
 
     @classmethod
-    def from_mesh(cls, mesh: trimesh.Trimesh) -> SceneObject:
-        """Build from a mesh in metres (``metadata`` as in :mod:`torchvision_pose.render.meshes`)."""
+    def from_mesh(cls, mesh: trimesh.Trimesh, *, rest_poses: bool = True) -> SceneObject:
+        """Build from a mesh in metres (``metadata`` as in :mod:`torchvision_pose.render.meshes`);
+        ``rest_poses=False`` skips :func:`rest_rotations` (which refuses a mesh without volume)."""
         from torchvision_pose.render.meshes import mesh_diameter
 
         try:
             hull = np.asarray(mesh.convex_hull.vertices, dtype=np.float64)
         except Exception:  # flat meshes have no 3D hull
             hull = np.asarray(mesh.vertices, dtype=np.float64)
-        R, w = rest_rotations(mesh)
+        R, w = rest_rotations(mesh) if rest_poses else (None, None)
         return cls(str(mesh.metadata.get("name", "object")), hull, mesh_diameter(hull), R, w)
 
     @property
@@ -344,6 +356,9 @@ def sample_tabletop_scene(
     placed_idx, R_m2w, p_w, radii = [], [], [], []
     for i in idx:
         obj = objects[int(i)]
+        if obj.rest_R is None:
+            raise ValueError(f"object {obj.name!r} has no rest rotations (SceneObject.from_mesh(rest_poses=False)): "
+                             f"the tabletop sampler needs them")
         R_rest = obj.rest_R[rng.choice(len(obj.rest_R), p=obj.rest_w)]
         R_yaw = _axis_angle(np.array([0.0, 0.0, 1.0]), rng.uniform(0, 2 * math.pi))
         phi = rng.uniform(0, 2 * math.pi)

@@ -138,6 +138,13 @@ def _read_json(path: Path) -> Any:
         raise ValueError(f"{path}: malformed JSON ({e}); delete it or choose another out_dir") from e
 
 
+def _plain_number(value: Any) -> Any:
+    # json.dumps's fallback for numpy numbers (np.int64(5) -> 5); anything else stays an error.
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"Object of type {type(value).__name__} is not JSON serializable")
+
+
 def _imwrite(path: Path, image: np.ndarray, params: Sequence[int] = ()) -> None:
     if not cv2.imwrite(str(path), image, list(params)):
         raise OSError(f"cannot write image {path}")
@@ -255,10 +262,17 @@ def _write_image_files(
     jpeg = [cv2.IMWRITE_JPEG_QUALITY, 95] if image_ext == ".jpg" else []
     write(scene_dir / "rgb" / f"{im_id:06d}{image_ext}", cv2.cvtColor(out.rgb, cv2.COLOR_RGB2BGR), jpeg)
     depth_units = np.rint(out.depth_m * np.float32(1000.0 / depth_scale))
-    depth_units[depth_units > 65535] = 0  # beyond the PNG's range: no measurement, as a sensor
+    beyond = depth_units > 65535
+    if beyond.any():
+        warnings.warn(f"depth beyond the depth PNG's range ({65535 * depth_scale:.2f} mm at depth_scale "
+                      f"{depth_scale:g}) is written as 0 (no measurement, as a sensor's); a larger depth_scale "
+                      f"keeps it", RuntimeWarning, stacklevel=2)
+        depth_units[beyond] = 0
     write(scene_dir / "depth" / f"{im_id:06d}.png", depth_units.astype(np.uint16))
 
-    dist_im = out.depth_m * ray_norm
+    # Visibility is computed from the depth as the file holds it (quantized, 0 beyond the range),
+    # as the BOP toolkit's calc_gt_info does from the depth files.
+    dist_im = depth_units.astype(np.float32) * np.float32(depth_scale / 1000.0) * ray_norm
     gts, infos = [], []
     for k, (R, t, sil) in enumerate(zip(scene.R_m2c, scene.t_m2c, out.silhouettes)):
         # everything below is computed on the silhouette's window only (the rest is empty)
@@ -654,6 +668,16 @@ def generate_bop_dataset(
         raise ValueError(f"K must be a finite (3, 3) matrix, instead got shape {K.shape}")
     if not (K[0, 0] > 0 and K[1, 1] > 0) or not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
         raise ValueError(f"K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, instead got {K.tolist()}")
+    if K[0, 1] != 0:
+        raise ValueError(f"K must have no skew (K[0, 1] = 0) for a BOP dataset: its camera.json has no field for "
+                         f"it and the BOP toolkit's renderers ignore it, instead got K[0, 1] = {K[0, 1]}")
+    try:
+        # As the manifest stores them (JSON: tuples become lists, numpy numbers plain ones), so
+        # that a resume with the same options compares equal.
+        sampler_options = json.loads(json.dumps(dict(sampler_options or {}), default=_plain_number))
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"sampler_options must be a mapping of option names to JSON values (numbers, strings, "
+                         f"lists), instead got {sampler_options!r} ({e})") from None
     for name, v in (("width", width), ("height", height), ("images_per_scene", images_per_scene), ("workers", workers)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
             raise ValueError(f"{name} must be an integer >= 1, instead got {v!r}")
@@ -686,7 +710,7 @@ def generate_bop_dataset(
         "format": _FORMAT_VERSION,
         "split": split,
         "sampler": sampler,
-        "sampler_options": dict(sampler_options or {}),
+        "sampler_options": sampler_options,
         "K": [float(x) for x in K.reshape(-1)],
         "width": int(width),
         "height": int(height),
@@ -734,7 +758,7 @@ def generate_bop_dataset(
             )
 
     render_meshes = [RenderMesh.from_trimesh(m) for m in meshes]
-    scene_objects = [SceneObject.from_mesh(m) for m in meshes]
+    scene_objects = [SceneObject.from_mesh(m, rest_poses=sampler == "tabletop") for m in meshes]
     obj_ids = [int(m.metadata["obj_id"]) for m in meshes]
 
     _write_models(root, meshes)
