@@ -78,17 +78,9 @@ def test_another_architecture_in_the_checkpoint_is_refused(tmp_path, tmp_path_fa
 def test_eval_uses_the_datasets_symmetries_at_bops_sampling(tmp_path, tmp_path_factory, monkeypatch):
     # The model samples the can's continuous symmetry at 36 angles for its loss; the BOP toolkit
     # evaluates at 315 (max_sym_disc_step 0.01), and so must tvpose eval.
-    import torchvision_pose.metrics as metrics
     from torchvision_pose.objects import BOP_CONTINUOUS_STEPS
 
-    seen = []
-    original = metrics.PoseEvaluator.__init__
-
-    def spy(self, objects, **kwargs):
-        seen.append(objects)
-        original(self, objects, **kwargs)
-
-    monkeypatch.setattr(metrics.PoseEvaluator, "__init__", spy)
+    seen = tiny.spy_on_evaluator_objects(monkeypatch)
     run = tiny.tiny_run(tmp_path_factory)
     ckpt = load_checkpoint(run / "checkpoint.pt")
     can = ckpt["objects"]["names"].index("can")

@@ -197,16 +197,7 @@ def test_resume_on_a_training_split_of_another_size_is_refused(tmp_path, tmp_pat
 
 def test_validation_uses_the_datasets_symmetries_at_bops_sampling(tmp_path, tmp_path_factory, monkeypatch):
     # As tvpose eval does: the val/ metrics of a run and tvpose eval on its checkpoint agree.
-    import torchvision_pose.metrics as metrics
-
-    seen = []
-    original = metrics.PoseEvaluator.__init__
-
-    def spy(self, objects, **kwargs):
-        seen.append(objects)
-        original(self, objects, **kwargs)
-
-    monkeypatch.setattr(metrics.PoseEvaluator, "__init__", spy)
+    seen = tiny.spy_on_evaluator_objects(monkeypatch)
     args = tiny.train_args(tmp_path / "r", tiny.data_dir(tmp_path_factory), iterations=1)
     with tiny.one_thread():
         assert main([*args, "--val-max-images", "1"]) == 0

@@ -69,3 +69,18 @@ def tiny_run(tmp_path_factory) -> Path:
 def data_dir(tmp_path_factory) -> Path:
     tiny_run(tmp_path_factory)
     return tmp_path_factory.getbasetemp() / "tvpose_tiny" / "data"
+
+
+def spy_on_evaluator_objects(monkeypatch) -> list:
+    """Record the ObjectSet of every ``PoseEvaluator`` built from now on (for the test's duration)."""
+    import torchvision_pose.metrics as metrics
+
+    seen: list = []
+    original = metrics.PoseEvaluator.__init__
+
+    def spy(self, objects, **kwargs):
+        seen.append(objects)
+        original(self, objects, **kwargs)
+
+    monkeypatch.setattr(metrics.PoseEvaluator, "__init__", spy)
+    return seen

@@ -3,25 +3,25 @@
 from __future__ import annotations
 
 import argparse
+from typing import Callable
 
 
-def positive_int(text: str) -> int:
-    """An ``argparse`` type: an integer >= 1 (the error names what was given)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, instead got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, instead got {value}")
-    return value
+def _int_at_least(lowest: int, kind: str) -> Callable[[str], int]:
+    # An argparse type: an integer >= lowest; the error names what was given.
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a {kind} integer, instead got {text!r}") from None
+        if value < lowest:
+            raise argparse.ArgumentTypeError(f"must be a {kind} integer, instead got {value}")
+        return value
+
+    parse.__name__ = f"{kind.replace('-', '_')}_int"  # argparse names the type in some messages
+    return parse
 
 
-def non_negative_int(text: str) -> int:
-    """An ``argparse`` type: an integer >= 0 (the error names what was given)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a non-negative integer, instead got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be a non-negative integer, instead got {value}")
-    return value
+#: An ``argparse`` type: an integer >= 1 (the error names what was given).
+positive_int = _int_at_least(1, "positive")
+#: An ``argparse`` type: an integer >= 0 (the error names what was given).
+non_negative_int = _int_at_least(0, "non-negative")
