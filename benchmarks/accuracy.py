@@ -467,8 +467,15 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
     run_dir = _run_dir(work, suite, budget, seed, variant)
     result_path = run_dir / "result.json"
     configs = _stage_configs(suite, budget, seed, variant, work, device)
+    settings = _run_settings(configs)
     if result_path.exists():
         result = json.loads(result_path.read_text())
+        if "settings" in result and result["settings"] != settings:
+            # The budget or a recipe changed since this run was trained: its numbers are not this budget's.
+            changed = sorted({k for old, new in zip(result["settings"], settings) for k in set(old) | set(new)
+                              if old.get(k) != new.get(k)}) or ["the number of stages"]
+            raise ValueError(f"{result_path}: this run was trained with other settings than budget {budget!r} gives "
+                             f"now ({', '.join(changed)} differ); delete {run_dir} to train it again, or restore them")
         missing_fit, missing_gt = TRAIN_FIT not in result["metrics"], GT_SYM not in result["metrics"]
         missing_det = DET_SYM not in result["metrics"]
         if missing_fit or missing_gt or missing_det:  # a run from before these diagnostics: add them
@@ -524,12 +531,21 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
     floors = {}
     for name, baseline in _floor_models(model, rot, trans):
         floors[name] = {**_evaluate(baseline, data.val, objects, dev), **_gt_errors(baseline, data, dev)}
-    result = {"suite": suite, "budget": budget, "seed": seed, "variant": variant,
+    result = {"suite": suite, "budget": budget, "seed": seed, "variant": variant, "code": _code_state(work),
+              "settings": settings,
               "overrides": VARIANTS[variant], "stages": stages, "wall_seconds_this_invocation": time.perf_counter() - t0,
               "metrics": learned, **floors,
               "constant_codes": {"rot": rot.tolist(), "trans": trans.tolist()}}
     _write_json(result_path, result)
     return result
+
+
+def _run_settings(configs: list[Any]) -> list[dict[str, Any]]:
+    """What a run's numbers depend on: each stage's training options, less those a resume may
+    change (folders, device, workers, logging)."""
+    from torchvision_pose.engine.config import RESUME_SAFE_FIELDS
+
+    return [{k: v for k, v in cfg.to_dict().items() if k not in RESUME_SAFE_FIELDS} for cfg in configs]
 
 
 def _floor_models(model: torch.nn.Module, rot: torch.Tensor, trans: torch.Tensor) -> tuple[tuple[str, Any], ...]:
@@ -743,6 +759,19 @@ def write_report(out: Path, results: list[dict[str, Any]], plan: list[tuple[int,
     return doc
 
 
+def _run_commits(runs: list[dict[str, Any]]) -> str:
+    """The commits the runs were trained at, with how many runs each (``result.json`` records its
+    code state since the runs were checked against their settings; earlier runs say nothing)."""
+    counts: dict[str, int] = {}
+    for r in runs:
+        code = r.get("code")
+        dirty = " (with uncommitted changes)" if code and code.get("dirty") else ""
+        key = (f"`{(code.get('commit') or 'unknown')[:7]}`{dirty}" if code
+               else "an unrecorded commit (run from before commits were recorded)")
+        counts[key] = counts.get(key, 0) + 1
+    return ", ".join(f"{k} ({n} run{'s' if n > 1 else ''})" for k, n in counts.items()) or "no run"
+
+
 def _stem(suite: str, budget: str) -> str:
     """Results file names: ``accuracy`` for the default budget, ``accuracy_smoke`` for the smoke
     budgets, ``accuracy_<budget>`` for the others; a suite other than ``tabletop`` is named after
@@ -765,7 +794,8 @@ def _markdown(doc: dict[str, Any]) -> str:
         f"Suite `{doc['suite']}` ({doc['suite_settings']['sampler']} scenes, {doc['suite_settings']['objects']} objects), "
         f"budget `{doc['budget']}` ({budget['note']}). Status: **{status}**.", "",
         f"Commit `{git['commit']}`" + (" (with uncommitted changes)" if git["dirty"] else "")
-        + f"; machine: {doc['machine']['cpu']}, {doc['machine']['cores']} cores, device {doc['machine']['device']}; "
+        + f" (this report); runs trained at {_run_commits(doc['runs'])}; machine: {doc['machine']['cpu']}, "
+        f"{doc['machine']['cores']} cores, device {doc['machine']['device']}; "
         f"load average at the end {', '.join(f'{x:.1f}' for x in doc['load_average'])}.", "",
         f"Command: `{doc['command']}`", "",
         "## Results", "",

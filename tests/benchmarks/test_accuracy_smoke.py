@@ -106,6 +106,28 @@ def test_second_invocation_resumes(smoke):
             assert back[part]["gt_per_object"][name] == pytest.approx(errors), (part, name)
 
 
+@pytest.mark.slow
+def test_a_run_of_other_settings_is_refused_not_mixed_in(smoke):
+    # Each result.json records its code state and the settings it was trained with; a budget
+    # edited since must not report the old run's numbers under the new settings.
+    tmp, doc, _ = smoke
+    assert all(len(r["code"]["commit"] or "x" * 40) == 40 for r in doc["runs"])
+    md = (tmp / "out" / "accuracy_smoke.md").read_text()
+    assert "(this report); runs trained at `" in md and "(2 runs)" in md
+    result = tmp / "work" / "tabletop" / "smoke" / "seed0" / "roi_nl" / "result.json"
+    saved = result.read_text()
+    edited = json.loads(saved)
+    edited["settings"][0]["iterations"] += 1
+    result.write_text(json.dumps(edited))
+    try:
+        proc = _run(tmp)
+        assert proc.returncode != 0
+        assert "this run was trained with other settings than budget 'smoke' gives now (iterations differ)" in (
+            proc.stderr)
+    finally:
+        result.write_text(saved)
+
+
 def test_results_files_of_each_suite_and_budget_have_their_own_name():
     stem = _load_module()._stem
     assert stem("tabletop", "cpu") == "accuracy" and stem("tabletop", "smoke-long") == "accuracy_smoke"
