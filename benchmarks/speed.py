@@ -61,6 +61,7 @@ import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -76,6 +77,7 @@ from torchvision.models.detection import FasterRCNN, fasterrcnn_mobilenet_v3_lar
 from torchvision.models.detection.backbone_utils import resnet_fpn_backbone
 
 ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
 sys.path.insert(0, str(ROOT))
 
 from torchvision_pose.models import (  # noqa: E402
@@ -1667,7 +1669,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1; 0 keeps torch's default)")
     p.add_argument("--quick", action="store_true", help="tiny sizes and 1 repeat, for the smoke test")
-    p.add_argument("--output", type=Path, default=ROOT / "benchmarks" / "results", help="where speed.json/.md go")
+    p.add_argument("--output", type=Path, default=None,
+                   help="where speed.json/.md go (default benchmarks/results; with --quick a temporary folder, "
+                        "so that a smoke run never replaces the committed results)")
     p.add_argument("--detections", type=int, default=100, help="box_detections_per_img (torchvision's default 100)")
     p.add_argument("--few-detections", type=int, default=10, help="second batch-1 inference setting (0: skip)")
     p.add_argument("--train-batch", type=int, default=2)
@@ -1697,8 +1701,17 @@ def rewrite_report(output: Path) -> dict[str, Any]:
     return result
 
 
+def output_folder(args: argparse.Namespace) -> Path:
+    """``--output``, else the committed results' folder, or with ``--quick`` a new temporary one
+    (a smoke run must never replace the committed results)."""
+    if args.output is not None:
+        return Path(args.output)
+    return Path(tempfile.mkdtemp(prefix="speed_quick_")) if args.quick else RESULTS
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
+    args.output = output_folder(args)
     if args.rewrite_report:
         return rewrite_report(args.output)
     settings = make_settings(args)

@@ -133,3 +133,17 @@ def test_rewrite_report_without_a_measurement_says_so(tmp_path):
     proc = subprocess.run([sys.executable, str(SCRIPT), "--rewrite-report", "--output", str(tmp_path)],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and f"no {tmp_path / 'speed.json'}" in proc.stderr
+
+
+def test_a_quick_run_never_writes_into_the_committed_results():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("speed_benchmark", SCRIPT)
+    speed = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(speed)
+    results = SCRIPT.parent / "results"
+    assert speed.output_folder(speed.parse_args([])) == results
+    quick = speed.output_folder(speed.parse_args(["--quick"]))
+    assert quick != results and quick.is_dir() and not any(quick.iterdir())
+    quick.rmdir()
+    assert speed.output_folder(speed.parse_args(["--quick", "--output", str(results)])) == results  # asked for
