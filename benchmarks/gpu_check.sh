@@ -51,8 +51,10 @@ if [ -n "${SMOKE:-}" ]; then
 else
     # The test files with CUDA cases (they skip those cases without a GPU).
     part tests 120 "$PY" -m pytest -q -p no:cacheprovider tests/ops tests/metrics tests/visualization
-    part speed 150 "$PY" benchmarks/speed.py --device cuda --threads 0 --skip-profile --output "$OUT"
-    part accuracy 300 "$PY" benchmarks/accuracy.py --suite full --budget gpu-short --variants roi_nl --seeds 0 \
+    # One torch thread, as the committed CPU numbers: PoseCoder's CPU comparison stays like for like.
+    part speed 150 "$PY" benchmarks/speed.py --device cuda --threads 1 --skip-profile --output "$OUT"
+    # The limits add up to 60 + 120 + 150 + 240 = 570 s, under the device tool's 10 minutes a command.
+    part accuracy 240 "$PY" benchmarks/accuracy.py --suite full --budget gpu-short --variants roi_nl --seeds 0 \
         --device cuda --work /tmp/gpu_check_work --output "$OUT"
 fi
 ls -l "$OUT" | tee -a "$LOG"

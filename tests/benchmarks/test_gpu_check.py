@@ -42,3 +42,12 @@ def test_what_the_script_calls_exists():
         if "benchmarks/speed.py" in line:
             for flag in re.findall(r"(--[a-z-]+)", line):
                 assert flag in speed, flag
+
+
+def test_the_parts_fit_in_one_device_command():
+    # The device tool runs a command for at most 10 minutes: the GPU run's limits must add up to less.
+    text = SCRIPT.read_text()
+    before, gpu_branch = text.split("\nelse\n", 1)
+    limits = [int(n) for n in re.findall(r"^part environment (\d+)", before, re.M)]
+    limits += [int(n) for n in re.findall(r"^\s+part \w+ (\d+)", gpu_branch.split("\nfi\n", 1)[0], re.M)]
+    assert len(limits) == 4 and sum(limits) <= 570, limits
