@@ -20,6 +20,7 @@ import argparse
 import json
 import os
 import platform
+import sys
 import tempfile
 import time
 
@@ -27,8 +28,12 @@ import cv2
 import numpy as np
 import torch
 
-from torchvision_pose.datasets import BOPDataset, YCBVideoDataset, ycbv_objects
-from torchvision_pose.objects import ObjectSet
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from speed import _git  # noqa: E402
+
+from torchvision_pose.datasets import BOPDataset, YCBVideoDataset, ycbv_objects  # noqa: E402
+from torchvision_pose.objects import ObjectSet  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results")
@@ -121,6 +126,7 @@ def samples_per_second(dataset: torch.utils.data.Dataset, seconds: float) -> dic
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=3.0, help="time per measurement")
+    parser.add_argument("--out", default=RESULTS, help="where datasets_speed.json/.md go (default: benchmarks/results)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
@@ -158,10 +164,14 @@ def main() -> None:
         "torch_threads": torch.get_num_threads(),
         "load_average_1min": round(os.getloadavg()[0], 2),
     }
-    os.makedirs(RESULTS, exist_ok=True)
-    with open(os.path.join(RESULTS, "datasets_speed.json"), "w") as f:
-        json.dump({"command": "python benchmarks/datasets_speed.py", "environment": env, "results": rows}, f, indent=2)
-    lines = ["# Dataset loading speed", "", "`python benchmarks/datasets_speed.py` — single process, "
+    os.makedirs(args.out, exist_ok=True)
+    git = _git(exclude=[":(exclude)benchmarks/results"])
+    with open(os.path.join(args.out, "datasets_speed.json"), "w") as f:
+        json.dump({"command": "python benchmarks/datasets_speed.py", "git": git, "environment": env, "results": rows},
+                  f, indent=2)
+    lines = ["# Dataset loading speed", "",
+             f"Commit `{git['commit']}`" + (" (with uncommitted changes)" if git["dirty"] else "") + ".", "",
+             "`python benchmarks/datasets_speed.py` — single process, "
              "`torch.set_num_threads(1)`, `cv2.setNumThreads(1)`.", "",
              "Environment: " + ", ".join(f"{k} {v}" for k, v in env.items()), "",
              "| case | samples/s (wall) | samples per CPU-s | CPU ms/sample | notes |",
@@ -178,7 +188,7 @@ def main() -> None:
               "wall-clock rate then drops with the other processes' load (the 1-minute load average at "
               "the end of the run is in the environment line), while samples per CPU-second is the "
               "rate of one dedicated core. PNG decoding (cv2/libpng) is most of the time."]
-    with open(os.path.join(RESULTS, "datasets_speed.md"), "w") as f:
+    with open(os.path.join(args.out, "datasets_speed.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     print("\n".join(lines))
 

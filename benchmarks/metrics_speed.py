@@ -41,9 +41,12 @@ from scipy.spatial.transform import Rotation
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from torchvision_pose.metrics import PoseEvaluator, adds  # noqa: E402
 from torchvision_pose.objects import ObjectSet  # noqa: E402
+
+from speed import _git  # noqa: E402
 
 YCBV_MODELS = ROOT.parent / "shared" / "data" / "ycbv_sample" / "models"
 
@@ -241,11 +244,15 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     load_end = os.getloadavg() if hasattr(os, "getloadavg") else None
     result["machine"]["load_average_at_end"] = load_end
+    result["git"] = _git(exclude=[":(exclude)benchmarks/results"])
     with open(args.out / "metrics_speed.json", "w") as f:
         json.dump(result, f, indent=2)
         f.write("\n")
     lines = [
         "# Metrics speed",
+        "",
+        f"Commit `{result['git']['commit']}`" + (" (with uncommitted changes)" if result["git"]["dirty"] else "")
+        + ".",
         "",
         f"`{result['command']}`: {n} instances x {P} points ({source}); {os.cpu_count()} CPUs, "
         f"torch threads {torch.get_num_threads()}; torch {torch.__version__}, scipy {result['versions']['scipy']}. "
@@ -271,7 +278,8 @@ def main() -> None:
         ]
     lines += [
         "",
-        f"Speed-up of ADD-S over the baseline: **{speedup:.2f}x** wall, **{speedup_cpu:.2f}x** CPU time; largest "
+        f"Speed-up of ADD-S over the baseline: **{speedup_cpu:.2f}x** CPU time (like for like: the KD-tree "
+        f"query may use every core, the baseline loop one), {speedup:.2f}x wall; largest "
         f"difference from the baseline {max_diff:.1e} m. ADD-S scaled to 15,000 instances: "
         f"{t_ours / n * 15000:.1f} s wall, {cpu_ours / n * 15000:.1f} s CPU; the 60 s wall budget is "
         f"{'met' if result['within_budget'] else 'not met'} in this run.",

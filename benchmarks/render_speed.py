@@ -27,6 +27,7 @@ import platform
 import resource
 import shutil
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -38,6 +39,9 @@ from torchvision_pose.render import demo_meshes, generate_bop_dataset
 from torchvision_pose.render.backends import RenderMesh, create_renderer
 from torchvision_pose.render.scenes import SAMPLERS, SceneObject
 from torchvision_pose.render.synth import _write_image_files
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from speed import _git  # noqa: E402
 
 WIDTH, HEIGHT = 640, 480
 K = [[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]]
@@ -179,6 +183,7 @@ def main() -> None:
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "processor": platform.processor(),
                     "load_average_before": [round(x, 2) for x in load_before],
                     "load_average_after": [round(x, 2) for x in load_after]},
+        "git": _git(exclude=[":(exclude)benchmarks/results"]),
         "targets_fps": {"gl": 20, "raycast": 5},
         "throughput": runs,
         "stage_profile": profiles,
@@ -188,6 +193,8 @@ def main() -> None:
     (out / "render_speed.json").write_text(json.dumps(result, indent=1) + "\n")
     lines = [
         "# Render speed (`benchmarks/render_speed.py`)", "",
+        f"Commit `{result['git']['commit']}`" + (" (with uncommitted changes)" if result["git"]["dirty"] else "")
+        + ".", "",
         f"{result['what']}; {os.cpu_count()} CPUs, load average {load_before[0]:.1f} before / "
         f"{load_after[0]:.1f} after (a shared machine: other processes compete for the cores).", "",
         "| backend | workers | rgb | images/s (best) | repeats | fixed cost (s) | CPU-ms / image | images/s on 2 free cores |",
