@@ -81,6 +81,20 @@ class TestTabletop:
         c = sample_tabletop_scene(np.random.default_rng(6), objects, K_small, W, H, num_objects=4)
         assert not np.array_equal(a.t_m2c, c.t_m2c) or not np.array_equal(a.object_indices, c.object_indices)
 
+    def test_every_object_centre_is_in_view_and_in_front(self, demo, K_small):
+        # Crowded scenes of small objects: where no camera in max_tries sees every centre, the
+        # objects out of view are dropped, not kept outside the image (or behind the camera).
+        from torchvision_pose.render.scenes import _project
+
+        _, objects = demo
+        for seed in range(200):
+            s = sample_tabletop_scene(np.random.default_rng(seed), objects, K_small, W, H, num_objects=8,
+                                      object_scale=(0.4, 0.5))
+            c = np.stack([R @ objects[i].centre + t for i, R, t in zip(s.object_indices, s.R_m2c, s.t_m2c)])
+            uv = _project(K_small, c)
+            assert (c[:, 2] > 0).all(), seed
+            assert ((uv >= 0) & (uv <= [W - 1, H - 1])).all(), (seed, uv)
+
     def test_objects_rest_on_plane(self, demo, K_small):
         _, objects = demo
         rng = np.random.default_rng(0)

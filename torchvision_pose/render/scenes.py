@@ -322,7 +322,8 @@ def sample_tabletop_scene(
         objects: the objects that may appear (:meth:`SceneObject.from_mesh`).
         K: ``(3, 3)`` intrinsics; width, height: image size.
         num_objects: instances in the scene (drawn without replacement when possible). Fewer
-            are placed if no free spot is found in ``max_tries`` attempts each.
+            are placed if no free spot is found in ``max_tries`` attempts each, or if no camera of
+            ``max_tries`` sees every centre (those the last camera does not see are dropped).
         backgrounds: images for the table texture and the backdrop (default: procedural).
         elevation_deg: range of the angle between the optical axis and the table plane.
         max_tilt_deg: largest angle between an object's rest "up" axis and the table normal.
@@ -396,8 +397,15 @@ def sample_tabletop_scene(
         c_cam = centres_w @ R_w2c.T + t_w2c
         uv = _project(K, c_cam)
         inside = (uv[:, 0] >= 0) & (uv[:, 0] <= width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= height - 1)
-        if bool(inside.all()) and bool((c_cam[:, 2] > _MIN_DEPTH + mean_diam).all()):
+        seen = inside & (c_cam[:, 2] > _MIN_DEPTH + mean_diam)
+        if bool(seen.all()):
             break
+    else:
+        # No camera in max_tries saw every centre (a crowded table of small objects): keep the
+        # objects the last one sees rather than some outside the image or behind the camera.
+        if seen.any():
+            placed_idx = [i for i, keep in zip(placed_idx, seen) if keep]
+            R_m2w, p_w = R_m2w[seen], p_w[seen]
 
     R_m2c = np.einsum("ij,njk->nik", R_w2c, R_m2w)
     t_m2c = p_w @ R_w2c.T + t_w2c
