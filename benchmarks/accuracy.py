@@ -491,6 +491,10 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
                         result[part].update(_gt_errors(m, data, dev))
                     if missing_det:  # the same detections again: only the new metric is taken
                         result[part][DET_SYM] = _evaluate(m, data.val, objects, dev)[DET_SYM]
+            # The numbers added now come from this code, the rest from the run's: say which.
+            added = [k for k, missing in ((TRAIN_FIT, missing_fit), (GT_SYM, missing_gt), (DET_SYM, missing_det))
+                     if missing]
+            result.setdefault("filled_in", []).append({"metrics": added, "code": _code_state(work)})
             _write_json(result_path, result)
         return result
     t0 = time.perf_counter()

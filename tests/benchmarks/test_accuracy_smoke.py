@@ -96,6 +96,9 @@ def test_second_invocation_resumes(smoke):
     proc = _run(tmp)
     assert proc.returncode == 0 and "seed 0 direct" not in proc.stdout, proc.stderr[-3000:]
     back = json.loads(result.read_text())
+    assert [f["metrics"] for f in back["filled_in"]] == [[
+        "train_gt_median_rotation_error_deg", "gt_median_rotation_error_sym_deg", "median_rotation_error_sym_deg"]]
+    assert len(back["filled_in"][0]["code"]["commit"] or "x" * 40) == 40
     for part in ("metrics", "box_only", "box_only_zero"):
         assert back[part].keys() == full[part].keys()
         for key in ("train_gt_median_rotation_error_deg", "gt_median_rotation_error_sym_deg",
