@@ -95,6 +95,13 @@ class TestTabletop:
             assert (c[:, 2] > 0).all(), seed
             assert ((uv >= 0) & (uv <= [W - 1, H - 1])).all(), (seed, uv)
 
+    def test_objects_too_large_for_any_camera_are_a_clear_error(self, K_small):
+        box = SceneObject.from_mesh(trimesh.creation.box((0.1, 0.1, 0.1)))
+        with pytest.raises(ValueError, match=r"no camera of 5 \(max_tries\) sees any of the"):
+            for seed in range(100):  # most seeds at this scale: no camera sees a centre
+                sample_tabletop_scene(np.random.default_rng(seed), [box], K_small, W, H, num_objects=3,
+                                      object_scale=(3.0, 3.0), max_tries=5)
+
     def test_objects_rest_on_plane(self, demo, K_small):
         _, objects = demo
         rng = np.random.default_rng(0)

@@ -323,7 +323,8 @@ def sample_tabletop_scene(
         K: ``(3, 3)`` intrinsics; width, height: image size.
         num_objects: instances in the scene (drawn without replacement when possible). Fewer
             are placed if no free spot is found in ``max_tries`` attempts each, or if no camera of
-            ``max_tries`` sees every centre (those the last camera does not see are dropped).
+            ``max_tries`` sees every centre (the camera that sees the most is kept, and the objects
+            it does not see are dropped; none seen is a ``ValueError``).
         backgrounds: images for the table texture and the backdrop (default: procedural).
         elevation_deg: range of the angle between the optical axis and the table plane.
         max_tilt_deg: largest angle between an object's rest "up" axis and the table normal.
@@ -385,6 +386,7 @@ def sample_tabletop_scene(
     # Camera: look at the group from above.
     up = np.array([0.0, 0.0, 1.0])
     target0 = np.array([centres_w[:, 0].mean(), centres_w[:, 1].mean(), 0.5 * centres_w[:, 2].mean()])
+    best: tuple | None = None  # (objects seen, the camera that saw them)
     for _ in range(max_tries):
         elev = math.radians(rng.uniform(lo_e, hi_e))
         azim = rng.uniform(0, 2 * math.pi)
@@ -400,12 +402,20 @@ def sample_tabletop_scene(
         seen = inside & (c_cam[:, 2] > _MIN_DEPTH + mean_diam)
         if bool(seen.all()):
             break
+        if best is None or int(seen.sum()) > best[0]:
+            best = (int(seen.sum()), (R_w2c, t_w2c, dist, seen))
     else:
-        # No camera in max_tries saw every centre (a crowded table of small objects): keep the
-        # objects the last one sees rather than some outside the image or behind the camera.
-        if seen.any():
-            placed_idx = [i for i, keep in zip(placed_idx, seen) if keep]
-            R_m2w, p_w = R_m2w[seen], p_w[seen]
+        # No camera in max_tries saw every centre (a crowded table of small objects): take the one
+        # that saw the most and drop the objects it does not see, rather than keep some outside the
+        # image or behind the camera.
+        assert best is not None
+        if best[0] == 0:
+            raise ValueError(f"no camera of {max_tries} (max_tries) sees any of the {len(placed_idx)} object centres "
+                             f"in front of it: objects this large for the image (object_scale={object_scale}) do not "
+                             f"fit; lower object_scale or raise max_tries")
+        R_w2c, t_w2c, dist, seen = best[1]
+        placed_idx = [i for i, keep in zip(placed_idx, seen) if keep]
+        R_m2w, p_w = R_m2w[seen], p_w[seen]
 
     R_m2c = np.einsum("ij,njk->nik", R_w2c, R_m2w)
     t_m2c = p_w @ R_w2c.T + t_w2c
