@@ -459,21 +459,25 @@ def _finite(v: Any) -> Any:
     return float(v) if isinstance(v, (int, float)) and math.isfinite(v) else None
 
 
-def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device: str) -> dict[str, Any]:
-    """Train (or resume) one variant, evaluate it and its box-only floors; writes and returns ``result.json``."""
+def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device: str,
+            code: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Train (or resume) one variant, evaluate it and its box-only floors; writes and returns ``result.json``.
+
+    ``code``: the code state to record (:func:`_code_state`, taken once when the invocation starts,
+    before it writes any report); by default taken now."""
+    code = code if code is not None else _code_state(work, work)
     from torchvision_pose.engine.baselines import fit_constant_pose_codes
     from torchvision_pose.engine.run import train
 
     run_dir = _run_dir(work, suite, budget, seed, variant)
     result_path = run_dir / "result.json"
     configs = _stage_configs(suite, budget, seed, variant, work, device)
-    settings = _run_settings(configs)
+    settings = _run_settings(suite, budget, configs)
     if result_path.exists():
         result = json.loads(result_path.read_text())
-        if "settings" in result and result["settings"] != settings:
+        changed = _settings_differences(result["settings"], settings) if "settings" in result else []
+        if changed:
             # The budget or a recipe changed since this run was trained: its numbers are not this budget's.
-            changed = sorted({k for old, new in zip(result["settings"], settings) for k in set(old) | set(new)
-                              if old.get(k) != new.get(k)}) or ["the number of stages"]
             raise ValueError(f"{result_path}: this run was trained with other settings than budget {budget!r} gives "
                              f"now ({', '.join(changed)} differ); delete {run_dir} to train it again, or restore them")
         missing_fit, missing_gt = TRAIN_FIT not in result["metrics"], GT_SYM not in result["metrics"]
@@ -494,7 +498,7 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
             # The numbers added now come from this code, the rest from the run's: say which.
             added = [k for k, missing in ((TRAIN_FIT, missing_fit), (GT_SYM, missing_gt), (DET_SYM, missing_det))
                      if missing]
-            result.setdefault("filled_in", []).append({"metrics": added, "code": _code_state(work)})
+            result.setdefault("filled_in", []).append({"metrics": added, "code": code})
             _write_json(result_path, result)
         return result
     t0 = time.perf_counter()
@@ -535,7 +539,7 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
     floors = {}
     for name, baseline in _floor_models(model, rot, trans):
         floors[name] = {**_evaluate(baseline, data.val, objects, dev), **_gt_errors(baseline, data, dev)}
-    result = {"suite": suite, "budget": budget, "seed": seed, "variant": variant, "code": _code_state(work),
+    result = {"suite": suite, "budget": budget, "seed": seed, "variant": variant, "code": code,
               "settings": settings,
               "overrides": VARIANTS[variant], "stages": stages, "wall_seconds_this_invocation": time.perf_counter() - t0,
               "metrics": learned, **floors,
@@ -544,12 +548,31 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
     return result
 
 
-def _run_settings(configs: list[Any]) -> list[dict[str, Any]]:
-    """What a run's numbers depend on: each stage's training options, less those a resume may
-    change (folders, device, workers, logging)."""
+def _run_settings(suite: str, budget: str, configs: list[Any]) -> dict[str, Any]:
+    """What a run's numbers depend on: the data (the suite's scenes, the budget's image counts and
+    size, which a prepared YCB-Video dataset folder does not show in the stage options) and each
+    stage's training options, less those a resume may change (folders, device, workers, logging)."""
     from torchvision_pose.engine.config import RESUME_SAFE_FIELDS
 
-    return [{k: v for k, v in cfg.to_dict().items() if k not in RESUME_SAFE_FIELDS} for cfg in configs]
+    data = {k: BUDGETS[budget].get(k) for k in ("train_images", "test_images", "image_size")}
+    return {"data": {**SUITES[suite], **data},
+            "stages": [{k: v for k, v in cfg.to_dict().items() if k not in RESUME_SAFE_FIELDS} for cfg in configs]}
+
+
+def _settings_differences(old: Any, new: dict[str, Any]) -> list[str]:
+    """The settings that differ between a recorded run and this budget's; an option added to
+    ``TrainConfig`` since the run counts as its default."""
+    from torchvision_pose.engine.config import TrainConfig
+
+    if isinstance(old, list):  # recorded before the data settings were
+        old = {"data": new["data"], "stages": old}
+    if len(old["stages"]) != len(new["stages"]):
+        return ["the number of stages"]
+    defaults = TrainConfig().to_dict()
+    changed = {f"data {k}" for k in set(old["data"]) | set(new["data"]) if old["data"].get(k) != new["data"].get(k)}
+    for a, b in zip(old["stages"], new["stages"]):
+        changed |= {k for k in set(a) | set(b) if a.get(k, defaults.get(k)) != b.get(k, defaults.get(k))}
+    return sorted(changed)
 
 
 def _floor_models(model: torch.nn.Module, rot: torch.Tensor, trans: torch.Tensor) -> tuple[tuple[str, Any], ...]:
@@ -729,10 +752,10 @@ def target_checks(table: dict[str, dict[str, Any]]) -> list[str]:
     return lines
 
 
-def _code_state(output: Path) -> dict[str, Any]:
+def _code_state(output: Path, work: Path | None = None) -> dict[str, Any]:
     """HEAD and whether the code differs from it; the results and work folders do not count."""
-    excluded = [p.resolve().relative_to(ROOT) for p in (output, ROOT / "benchmarks" / "work")
-                if p.resolve().is_relative_to(ROOT)]
+    folders = (output, ROOT / "benchmarks" / "work", *((work,) if work is not None else ()))
+    excluded = [p.resolve().relative_to(ROOT) for p in folders if p.resolve().is_relative_to(ROOT)]
     return _git(exclude=[f":(exclude){p}" for p in excluded])
 
 
@@ -950,6 +973,7 @@ def main(argv: list[str] | None = None) -> int:
         paths = [_run_dir(args.work, args.suite, args.budget, s, v) / "result.json" for s, v in plan]
         return [json.loads(p.read_text()) for p in paths if p.exists()]
 
+    code = _code_state(args.output, args.work)  # before this invocation writes any report
     for seed, variant in plan:
         done = (_run_dir(args.work, args.suite, args.budget, seed, variant) / "result.json").exists()
         elapsed = (time.perf_counter() - started) / 60
@@ -958,10 +982,10 @@ def main(argv: list[str] | None = None) -> int:
                   flush=True)
             break
         if done:
-            run_one(args.suite, args.budget, seed, variant, args.work, args.device)  # adds a missing diagnostic
+            run_one(args.suite, args.budget, seed, variant, args.work, args.device, code)  # adds a missing diagnostic
             continue
         print(f"accuracy: {args.suite}/{args.budget} seed {seed} {variant}", flush=True)
-        run_one(args.suite, args.budget, seed, variant, args.work, args.device)
+        run_one(args.suite, args.budget, seed, variant, args.work, args.device, code)
         write_report(args.output, finished(), plan, args, started)
     doc = write_report(args.output, finished(), plan, args, started)
     print(_markdown(doc))

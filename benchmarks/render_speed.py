@@ -40,8 +40,6 @@ from torchvision_pose.render.backends import RenderMesh, create_renderer
 from torchvision_pose.render.scenes import SAMPLERS, SceneObject
 from torchvision_pose.render.synth import _write_image_files
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from speed import _git  # noqa: E402
 
 WIDTH, HEIGHT = 640, 480
 K = [[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]]
@@ -145,6 +143,15 @@ def stage_profile(backend: str, n: int) -> dict:
             "encode_ms": {k: 1000 * statistics.mean(v) for k, v in enc.items()}}
 
 
+
+def _code_state() -> dict:
+    # Imported here, not at the top: the generator's worker processes re-import this script, and
+    # speed.py's imports (torchvision's detection models) would land in the timed window.
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from speed import _git
+
+    return _git(exclude=[":(exclude)benchmarks/results"])
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--gl-images", type=int, default=40)
@@ -183,7 +190,7 @@ def main() -> None:
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "processor": platform.processor(),
                     "load_average_before": [round(x, 2) for x in load_before],
                     "load_average_after": [round(x, 2) for x in load_after]},
-        "git": _git(exclude=[":(exclude)benchmarks/results"]),
+        "git": _code_state(),
         "targets_fps": {"gl": 20, "raycast": 5},
         "throughput": runs,
         "stage_profile": profiles,

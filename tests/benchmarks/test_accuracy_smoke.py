@@ -119,14 +119,28 @@ def test_a_run_of_other_settings_is_refused_not_mixed_in(smoke):
     assert "(this report); runs trained at `" in md and "(2 runs)" in md
     result = tmp / "work" / "tabletop" / "smoke" / "seed0" / "roi_nl" / "result.json"
     saved = result.read_text()
-    edited = json.loads(saved)
-    edited["settings"][0]["iterations"] += 1
-    result.write_text(json.dumps(edited))
     try:
+        edited = json.loads(saved)
+        edited["settings"]["stages"][0]["iterations"] += 1
+        edited["settings"]["data"]["train_images"] += 1
+        result.write_text(json.dumps(edited))
         proc = _run(tmp)
         assert proc.returncode != 0
-        assert "this run was trained with other settings than budget 'smoke' gives now (iterations differ)" in (
-            proc.stderr)
+        assert ("this run was trained with other settings than budget 'smoke' gives now (data train_images, "
+                "iterations differ)") in proc.stderr
+        # An option TrainConfig gained since the run (absent from its record) counts as its default.
+        edited = json.loads(saved)
+        edited["settings"]["stages"][0].pop("amp_dtype")
+        result.write_text(json.dumps(edited))
+        assert _run(tmp).returncode == 0
+        # A run from before any of this was recorded resumes, and the report says its commit is unknown.
+        legacy = json.loads(saved)
+        legacy.pop("settings"), legacy.pop("code")
+        result.write_text(json.dumps(legacy))
+        proc = _run(tmp)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        md = (tmp / "out" / "accuracy_smoke.md").read_text()
+        assert "an unrecorded commit (run from before commits were recorded) (1 run)" in md
     finally:
         result.write_text(saved)
 
