@@ -556,7 +556,9 @@ def _mp_context():
     # workers: scripts must guard their entry point with `if __name__ == "__main__":`.
     if "forkserver" in multiprocessing.get_all_start_methods():
         ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload([__name__])
+        # torchvision.ops too: the GL renderer imports it before its EGL context (see GLRenderer),
+        # about 1.7 s per worker here when each worker pays it.
+        ctx.set_forkserver_preload([__name__, "torchvision.ops"])
         return ctx
     return multiprocessing.get_context("spawn")
 
