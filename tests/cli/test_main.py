@@ -43,3 +43,11 @@ def test_counts_and_sizes_must_be_positive(argv, option, given, capsys):
     assert e.value.code == 2
     kind = "non-negative" if option == "--workers" else "positive"
     assert f"argument {option}: must be a {kind} integer, instead got {given}" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", ["demo", "eval", "export", "predict", "synth", "train"])
+def test_each_command_module_runs_as_tvpose_command(command):
+    out = subprocess.run([sys.executable, "-m", f"torchvision_pose.cli.{command}", "--help"], capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.startswith(f"usage: tvpose {command}")

@@ -62,3 +62,9 @@ def run(args: argparse.Namespace) -> int:
               f"{gt['fitted_constant']['median_rotation_error_deg']:.1f} deg)")
     print(f"report: {report.report}")
     return 0
+
+
+if __name__ == "__main__":  # python -m torchvision_pose.cli.demo, the same as tvpose demo
+    from torchvision_pose.cli import main
+
+    sys.exit(main(["demo", *sys.argv[1:]]))

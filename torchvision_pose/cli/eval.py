@@ -70,3 +70,9 @@ def run(args: argparse.Namespace) -> int:
             print(f"  {key}: {overall[key]:.2f}")
     print(f"results: {args.output}/metrics.md")
     return 0
+
+
+if __name__ == "__main__":  # python -m torchvision_pose.cli.eval, the same as tvpose eval
+    from torchvision_pose.cli import main
+
+    sys.exit(main(["eval", *sys.argv[1:]]))

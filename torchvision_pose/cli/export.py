@@ -75,3 +75,9 @@ def run(args: argparse.Namespace) -> int:
              f"{max(result.max_abs_diff.values(), default=0.0):.2g})" if result.verified else "not verified")
     print(f"exported {result.format} ({result.method}) to {result.path}: {check}")
     return 0
+
+
+if __name__ == "__main__":  # python -m torchvision_pose.cli.export, the same as tvpose export
+    from torchvision_pose.cli import main
+
+    sys.exit(main(["export", *sys.argv[1:]]))

@@ -84,3 +84,9 @@ def run(args: argparse.Namespace) -> int:
     if summary.bop_csv:
         print(f"BOP results: {summary.bop_csv}")
     return 0
+
+
+if __name__ == "__main__":  # python -m torchvision_pose.cli.predict, the same as tvpose predict
+    from torchvision_pose.cli import main
+
+    sys.exit(main(["predict", *sys.argv[1:]]))

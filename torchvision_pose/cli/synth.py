@@ -6,6 +6,7 @@ Thin wrapper over :func:`torchvision_pose.render.synth.generate_bop_dataset`.
 from __future__ import annotations
 
 import argparse
+import sys
 
 from torchvision_pose.cli._args import positive_int
 
@@ -109,3 +110,9 @@ def run(args: argparse.Namespace) -> int:
         f"{result.num_skipped} already there) with the {result.backend} backend"
     )
     return 0
+
+
+if __name__ == "__main__":  # python -m torchvision_pose.cli.synth, the same as tvpose synth
+    from torchvision_pose.cli import main
+
+    sys.exit(main(["synth", *sys.argv[1:]]))

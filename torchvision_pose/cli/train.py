@@ -110,3 +110,9 @@ def run(args: argparse.Namespace) -> int:
         shown = {k: round(v, 2) for k, v in result.metrics.items() if k in ("auc_add", "auc_adds", "add_or_adds_0.1d")}
         print(f"evaluation ({result.output / 'eval' / 'metrics.md'}): {shown}")
     return 0
+
+
+if __name__ == "__main__":  # python -m torchvision_pose.cli.train, the same as tvpose train
+    from torchvision_pose.cli import main
+
+    sys.exit(main(["train", *sys.argv[1:]]))
