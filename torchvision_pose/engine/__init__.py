@@ -37,6 +37,7 @@ _EXPORTS = {
     "evaluate_checkpoint": "evaluate",
     "dataset_models": "evaluate",
     "with_dataset_symmetries": "evaluate",
+    "evaluation_objects": "evaluate",
     "predict_to_folder": "predict",
     "export_model": "export",
     "run_demo": "demo",

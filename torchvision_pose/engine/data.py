@@ -222,13 +222,15 @@ def batch_to_device(images: Sequence[torch.Tensor], targets: Sequence[dict[str, 
 
 
 class DatasetSplits:
-    """The datasets of a run: ``train`` and ``val`` (``None`` when not evaluated) and the
-    ObjectSet they are labelled with."""
+    """The datasets of a run: ``train`` and ``val`` (``None`` when not evaluated), the ObjectSet
+    they are labelled with and the dataset folder they come from (``root``)."""
 
-    def __init__(self, train: Dataset | None, val: Dataset | None, objects: ObjectSet) -> None:
+    def __init__(self, train: Dataset | None, val: Dataset | None, objects: ObjectSet,
+                 root: str | os.PathLike | None = None) -> None:
         self.train = train
         self.val = val
         self.objects = objects
+        self.root = root
 
 
 def synthetic_intrinsics(width: int, height: int) -> list[list[float]]:

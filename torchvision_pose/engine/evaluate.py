@@ -25,7 +25,8 @@ from torchvision_pose.engine.trainer import autocast
 from torchvision_pose.objects import BOP_CONTINUOUS_STEPS, ObjectSet
 
 __all__ = ["predict_batch", "evaluate_model", "scalar_metrics", "PREDICTION_KEYS", "dataset_objects_differences",
-           "dataset_models", "with_dataset_symmetries", "open_eval_dataset", "evaluate_checkpoint"]
+           "dataset_models", "with_dataset_symmetries", "evaluation_objects", "open_eval_dataset",
+           "evaluate_checkpoint"]
 
 #: The per-detection outputs of a PoseRCNN kept for evaluation and prediction files.
 PREDICTION_KEYS = ("boxes", "labels", "scores", "rotations", "quaternions", "translations")
@@ -179,8 +180,21 @@ def with_dataset_symmetries(objects: ObjectSet, dataset_objects: ObjectSet) -> O
     symmetries = []
     for k, obj_id in enumerate(objects.obj_ids.tolist()):
         src, j = (dataset_objects, by_id[int(obj_id)]) if int(obj_id) in by_id else (objects, k)
-        symmetries.append(src.symmetries[j, : int(src.num_symmetries[j])].detach().cpu().double())
+        symmetries.append(src.symmetries[j, : int(src.num_symmetries[j])])
     return objects.with_symmetries(symmetries)
+
+
+def evaluation_objects(objects: ObjectSet, kind: str, root: str | os.PathLike,
+                       dataset_objects: ObjectSet | None = None) -> ObjectSet:
+    """The objects as an evaluation on the dataset at ``root`` uses them: for a BOP or synthetic
+    dataset with a ``models_info.json``, with its own symmetries as the BOP toolkit samples them
+    (:func:`with_dataset_symmetries`; ``dataset_objects`` when already read by
+    :func:`dataset_models`); YCB-Video's own format has none to give (only ADD-S flags), and a
+    folder without models leaves ``objects`` as they are."""
+    if kind == "ycbv":
+        return objects
+    own = dataset_objects if dataset_objects is not None else dataset_models(kind, root)
+    return with_dataset_symmetries(objects, own) if own is not None else objects
 
 
 def open_eval_dataset(kind: str, root: str | os.PathLike, split: str, objects: ObjectSet, *,
@@ -242,13 +256,9 @@ def evaluate_checkpoint(
     if root is None:
         raise ValueError("give the dataset folder (--data DIR): the checkpoint does not name one")
     split = split or cfg.get("val_split") or "test"
-    if not Path(root).is_dir():
-        raise FileNotFoundError(f"dataset folder {root} does not exist")
-    own = dataset_models(kind, root)
+    own = dataset_models(kind, root)  # None for a missing folder, which open_eval_dataset reports
     ds = open_eval_dataset(kind, root, split, objects, dataset_objects=own)
-    # A BOP dataset's errors use its own symmetries, as the BOP toolkit samples them (the model's
-    # may be coarser); YCB-Video's own format has none to give, only ADD-S flags.
-    eval_objects = with_dataset_symmetries(objects, own) if own is not None and kind != "ycbv" else objects
+    eval_objects = evaluation_objects(objects, kind, root, own)
     result = evaluate_model(model, ds, eval_objects, device=dev, batch_size=batch_size, workers=workers,
                             max_images=max_images, out_dir=out_dir, matching=matching)
     Path(out_dir, "eval_info.json").write_text(json.dumps({

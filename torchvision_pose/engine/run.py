@@ -47,7 +47,7 @@ from torchvision_pose.engine.distributed import (
     wrap_ddp,
 )
 from torchvision_pose.engine.errors import CheckpointError, IncompatibleCheckpointError
-from torchvision_pose.engine.evaluate import dataset_models, evaluate_model, scalar_metrics, with_dataset_symmetries
+from torchvision_pose.engine.evaluate import evaluate_model, evaluation_objects, scalar_metrics
 from torchvision_pose.engine.run_log import RunLog
 from torchvision_pose.engine.trainer import (
     build_lr_scheduler,
@@ -130,7 +130,7 @@ def build_datasets(cfg: TrainConfig, dist: DistInfo = DistInfo(), *, objects: Ob
         objects = objects if objects is not None else val_ds.objects  # type: ignore[attr-defined]
     if objects is None:
         raise ValueError("no dataset to take the objects from: give a training split or a val_split")
-    return DatasetSplits(train_ds, val_ds, objects)
+    return DatasetSplits(train_ds, val_ds, objects, root)
 
 
 def _read_init(path: str) -> tuple[dict[str, Any] | None, dict[str, torch.Tensor] | None]:
@@ -260,10 +260,7 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
         (output / "config.yaml").write_text(config_to_yaml(recorded))
     # Validation errors use the dataset's own symmetries at the BOP toolkit's sampling, as
     # `tvpose eval` does (the model's may be coarser, for its loss).
-    eval_objects = objects
-    if data.val is not None and cfg.dataset != "ycbv":
-        own = dataset_models(cfg.dataset, cfg.data or Path(cfg.output) / "data")
-        eval_objects = with_dataset_symmetries(objects, own) if own is not None else objects
+    eval_objects = evaluation_objects(objects, cfg.dataset, data.root) if data.val is not None else objects
 
     # Same initial weights on every rank (DDP also broadcasts rank 0's), then per-rank streams.
     _seed_everything(cfg.seed)
