@@ -750,8 +750,9 @@ def generate_bop_dataset(
         )
 
     _check_other_splits(root, split, cfg)
+    done = _finished(split_dir)  # the images already rendered (none left after resume=False's clean-up)
     if resume:
-        held = sum(len(ids) for ids in _finished(split_dir).values())
+        held = sum(len(ids) for ids in done.values())
         if held > num_images:
             raise ValueError(
                 f"{root} holds {held} images in its '{split}' split, more than num_images={num_images}; resuming "
@@ -771,7 +772,6 @@ def generate_bop_dataset(
     _atomic_write_text(manifest_path, json.dumps(cfg, indent=1) + "\n")
     split_dir.mkdir(parents=True, exist_ok=True)
 
-    done = _finished(split_dir)
     todo = [n for n in range(num_images) if (n % images_per_scene) not in done.get(n // images_per_scene, set())]
     skipped = num_images - len(todo)
 
