@@ -248,7 +248,11 @@ def train_step(
 def _check_finite_parameters(model: nn.Module, step: int, lr: float) -> None:
     """Refuse to evaluate or checkpoint weights that became non-finite (too large a step, or a
     NaN gradient unclipped): the last good checkpoint and evaluation must stay what they were."""
-    bad = [name for name, p in model.named_parameters() if not bool(torch.isfinite(p.detach()).all())]
+    named = list(model.named_parameters())
+    if not named:
+        return
+    finite = torch.stack([torch.isfinite(p.detach()).all() for _, p in named]).tolist()  # one device sync
+    bad = [name for (name, _), ok in zip(named, finite) if not ok]
     if bad:
         shown = ", ".join(bad[:3]) + (f" and {len(bad) - 3} more" if len(bad) > 3 else "")
         raise NonFiniteLossError(
