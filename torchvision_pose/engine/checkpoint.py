@@ -138,7 +138,7 @@ def save_checkpoint(checkpoint: Mapping[str, Any], path: str | os.PathLike) -> P
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp = _temporary(path, str(os.getpid()))
     try:
         with open(tmp, "wb") as f:
             torch.save(dict(checkpoint), f)
@@ -165,12 +165,18 @@ def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
     killed while writing: ``.{name}.tmp-{pid}``, one checkpoint-sized file per crash); call it
     when a run starts in that folder, before any write of its own. Returns the files removed."""
     path = Path(path)
+    prefix = _temporary(path, "").name
     removed = []
-    for tmp in path.parent.glob(f".{path.name}.tmp-*"):
-        if tmp.name[len(path.name) + 6:].isdigit() and tmp.is_file():
+    for tmp in path.parent.glob(f"{prefix}*"):
+        if tmp.name[len(prefix):].isdigit() and tmp.is_file():
             tmp.unlink(missing_ok=True)
             removed.append(tmp)
     return removed
+
+
+def _temporary(path: Path, pid: str) -> Path:
+    # Where save_checkpoint writes before renaming over `path` (one name per writing process).
+    return path.with_name(f".{path.name}.tmp-{pid}")
 
 
 def _fsync_dir(folder: Path) -> None:
