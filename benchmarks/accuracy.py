@@ -460,12 +460,11 @@ def _finite(v: Any) -> Any:
 
 
 def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device: str,
-            code: dict[str, Any] | None = None) -> dict[str, Any]:
+            code: dict[str, Any]) -> dict[str, Any]:
     """Train (or resume) one variant, evaluate it and its box-only floors; writes and returns ``result.json``.
 
     ``code``: the code state to record (:func:`_code_state`, taken once when the invocation starts,
-    before it writes any report); by default taken now."""
-    code = code if code is not None else _code_state(work, work)
+    before it writes any report)."""
     from torchvision_pose.engine.baselines import fit_constant_pose_codes
     from torchvision_pose.engine.run import train
 
@@ -559,13 +558,11 @@ def _run_settings(suite: str, budget: str, configs: list[Any]) -> dict[str, Any]
             "stages": [{k: v for k, v in cfg.to_dict().items() if k not in RESUME_SAFE_FIELDS} for cfg in configs]}
 
 
-def _settings_differences(old: Any, new: dict[str, Any]) -> list[str]:
+def _settings_differences(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
     """The settings that differ between a recorded run and this budget's; an option added to
     ``TrainConfig`` since the run counts as its default."""
     from torchvision_pose.engine.config import TrainConfig
 
-    if isinstance(old, list):  # recorded before the data settings were
-        old = {"data": new["data"], "stages": old}
     if len(old["stages"]) != len(new["stages"]):
         return ["the number of stages"]
     defaults = TrainConfig().to_dict()

@@ -19,8 +19,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-__all__ = ["BOP_CONTINUOUS_STEPS", "ObjectSet", "UNITS", "bop_symmetries", "box_corners", "continuous_symmetries", "max_distance",
-           "reference_size"]
+__all__ = ["BOP_CONTINUOUS_STEPS", "ObjectSet", "UNITS", "bop_symmetries", "box_corners", "continuous_symmetries",
+           "max_distance", "reference_size"]
 
 # A mesh whose diameter falls outside this range (in metres) after unit conversion almost surely
 # had its unit given wrong (a mug of 100 m, a car of 0.2 mm).
