@@ -155,6 +155,14 @@ def test_checkpoint_from_before_non_local_scale_reads_as_unscaled():
         check_compatible(ckpt, builder_kwargs={**ckpt["builder_kwargs"], "non_local_scale": True})
 
 
+def test_checkpoint_from_before_pose_roi_output_size_reads_as_14():
+    ckpt = _ckpt(rotation="quat")
+    assert "pose_roi_output_size" not in ckpt["builder_kwargs"]
+    check_compatible(ckpt, builder_kwargs={**ckpt["builder_kwargs"], "pose_roi_output_size": 14})
+    with pytest.raises(IncompatibleCheckpointError, match="pose_roi_output_size=14 instead of 7"):
+        check_compatible(ckpt, builder_kwargs={**ckpt["builder_kwargs"], "pose_roi_output_size": 7})
+
+
 def test_rng_state_round_trip_through_a_file(tmp_path):
     state = capture_rng_state()
     expected = (torch.rand(3), np.random.rand(2), random.random())

@@ -52,10 +52,13 @@ def _live_pose_loss(model, image, target):
                          PoseCoder(heads.rotation_repr, heads.pose_parameterization))
 
 
-def test_cached_features_give_the_live_features_pose_loss():
+@pytest.mark.parametrize("pose_roi_output_size", [14, 7])
+def test_cached_features_give_the_live_features_pose_loss(pose_roi_output_size):
     # Zero jitter: every pose RoI is the ground-truth box, so the cached branch's loss must be the
-    # loss computed from features recomputed now, in the resized image's frame.
-    model = _model(pose_jitter_scale=0.0, pose_jitter_shift=0.0, pose_gt_jitter=1)
+    # loss computed from features recomputed now, in the resized image's frame (with either pooler size).
+    model = _model(pose_jitter_scale=0.0, pose_jitter_shift=0.0, pose_gt_jitter=1,
+                   pose_roi_output_size=pose_roi_output_size)
+    assert model.roi_heads.pose_roi_pool.output_size == (pose_roi_output_size,) * 2
     items = _items()
     for dtype, tol in ((torch.float32, 1e-5), (torch.float16, 2e-2)):
         cache = cache_pose_features(model, items, dtype=dtype)

@@ -20,6 +20,7 @@ from _posercnn_testing import (
 )
 from torch import nn
 from torchvision.models.detection import FasterRCNN, fasterrcnn_mobilenet_v3_large_fpn
+from torchvision.ops import MultiScaleRoIAlign
 from torchvision.ops.misc import FrozenBatchNorm2d
 
 from torchvision_pose.models import (
@@ -96,13 +97,17 @@ class TestTraining:
             dict(pose_loss="symmetric+corners"),
             dict(pose_parameterization="direct"),
             dict(non_local_scale=True),
+            dict(pose_roi_output_size=7),
         ],
-        ids=["6d", "class_agnostic", "no_non_local", "symmetric+corners", "direct", "non_local_scale"],
+        ids=["6d", "class_agnostic", "no_non_local", "symmetric+corners", "direct", "non_local_scale", "roi_7x7"],
     )
     def test_options(self, objects, kwargs):
         model = tiny_model(objects, **kwargs).train()
         if "non_local_scale" in kwargs:
             assert model.roi_heads.pose_head.non_local.use_scale
+        if "pose_roi_output_size" in kwargs:
+            assert model.roi_heads.pose_roi_pool.output_size == (7, 7)
+            assert model.roi_heads.pose_head.non_local is not None
         losses = model(images(), train_targets(objects))
         assert torch.isfinite(losses["loss_pose"]) and losses["loss_pose"] > 0
         losses["loss_pose"].backward()
@@ -123,6 +128,30 @@ class TestTraining:
                           non_local_scale=True)
         model = tiny_model(objects, pose_head=scaled, pose_representation_size=32, non_local_scale=True)
         assert model.roi_heads.pose_head is scaled
+
+    def test_pose_roi_output_size_sizes_pooler_and_head(self, objects):
+        # The pooled map and the head agree on the size, and the head's input is that size.
+        model = tiny_model(objects, pose_roi_output_size=7).eval()
+        features = {"0": torch.rand(1, 32, 24, 32)}
+        boxes = [torch.tensor([[4.0, 4.0, 60.0, 50.0], [10.0, 20.0, 30.0, 40.0]])]
+        pooled = model.roi_heads.pose_roi_pool(features, boxes, [(96, 128)])
+        assert pooled.shape[-2:] == (7, 7)
+        assert model.roi_heads.pose_head(pooled).shape[0] == 2
+        assert tiny_model(objects).roi_heads.pose_roi_pool.output_size == (14, 14)
+
+    @pytest.mark.parametrize("size", [0, -3, 7.0, True, "7"])
+    def test_pose_roi_output_size_refuses_bad_values(self, objects, size):
+        with pytest.raises(ValueError, match=rf"pose_roi_output_size must be a positive int, instead got {size!r}"):
+            tiny_model(objects, pose_roi_output_size=size)
+
+    def test_pose_roi_output_size_is_never_dropped(self, objects):
+        # Like non_local_scale: it configures the default pooler only, so with a given pooler or the
+        # box-only head it would be silently lost.
+        with pytest.raises(ValueError, match=r"pose_roi_output_size=7 sizes the default pose RoI pooler, instead got "
+                                             r"box_only_pose=True"):
+            tiny_model(objects, box_only_pose=True, pose_roi_output_size=7)
+        with pytest.raises(ValueError, match=r"instead got a given pose_roi_pool \(MultiScaleRoIAlign\)"):
+            tiny_model(objects, pose_roi_pool=MultiScaleRoIAlign(["0"], 7, 2), pose_roi_output_size=7)
 
     def test_direct_parameterization_reaches_the_loss_and_the_decoder(self, objects):
         # The same weights give another loss and other poses when only the parameterization

@@ -331,7 +331,7 @@ _SETTINGS = frozenset({
 
 # Architecture arguments added after checkpoints were first written: a checkpoint without one was
 # built with this value.
-_ADDED_ARCHITECTURE_DEFAULTS = {"pose_parameterization": "roi", "non_local_scale": False}
+_ADDED_ARCHITECTURE_DEFAULTS = {"pose_parameterization": "roi", "non_local_scale": False, "pose_roi_output_size": 14}
 
 
 def is_architecture_argument(name: str) -> bool:

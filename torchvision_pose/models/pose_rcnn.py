@@ -129,6 +129,7 @@ def _build_pose_branch(
     pose_roi_pool: Optional[nn.Module],
     pose_head: Optional[nn.Module],
     pose_predictor: Optional[nn.Module],
+    pose_roi_output_size: int,
     rotation_repr: str,
     pose_parameterization: str,
     non_local: bool,
@@ -140,6 +141,13 @@ def _build_pose_branch(
     box_only_pose: bool,
 ) -> dict[str, Any]:
     """The pose-branch keyword arguments of :class:`PoseRoIHeads`, with the default modules."""
+    size = pose_roi_output_size
+    if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+        raise ValueError(f"pose_roi_output_size must be a positive int, instead got {pose_roi_output_size!r}")
+    if pose_roi_output_size != 14 and (pose_roi_pool is not None or box_only_pose):
+        given = "box_only_pose=True" if box_only_pose else f"a given pose_roi_pool ({type(pose_roi_pool).__name__})"
+        raise ValueError(f"pose_roi_output_size={pose_roi_output_size} sizes the default pose RoI pooler, instead "
+                         f"got {given}; set the given pooler's output_size instead")
     coder = PoseCoder(rotation_repr, pose_parameterization)
     head_scales = isinstance(pose_head, PoseHead) and pose_head.has_non_local and pose_head.non_local.use_scale
     if non_local_scale and (box_only_pose or (pose_head is not None and not head_scales)):
@@ -160,7 +168,9 @@ def _build_pose_branch(
         pose_head = nn.Flatten(start_dim=1)
         pose_predictor = BoxOnlyPosePredictor(coder.rotation_dim)
     if pose_roi_pool is None:
-        pose_roi_pool = MultiScaleRoIAlign(featmap_names=featmap_names, output_size=14, sampling_ratio=2)
+        pose_roi_pool = MultiScaleRoIAlign(
+            featmap_names=featmap_names, output_size=pose_roi_output_size, sampling_ratio=2
+        )
     if pose_head is None:
         output_size = getattr(pose_roi_pool, "output_size", (14, 14))
         resolution = output_size[0] if isinstance(output_size, (tuple, list)) else int(output_size)
@@ -263,18 +273,22 @@ class PoseRCNN(FasterRCNN):
     with Non-local Attention").
 
     The detector is torchvision's ``FasterRCNN`` unchanged; the pose branch (``roi_heads.pose_*``,
-    see :class:`PoseRoIHeads`) pools 14x14 FPN features per RoI, applies a non-local block and a
-    small conv/FC head (:class:`PoseHead`) and regresses per-class pose codes in the RoI's virtual
-    camera (:class:`PosePredictor`), decoded into ``R_m2c`` and ``t_m2c`` by a :class:`PoseCoder`.
+    see :class:`PoseRoIHeads`) pools 14x14 FPN features per RoI (``pose_roi_output_size``),
+    applies a non-local block and a small conv/FC head (:class:`PoseHead`) and regresses per-class
+    pose codes in the RoI's virtual camera (:class:`PosePredictor`), decoded into ``R_m2c`` and
+    ``t_m2c`` by a :class:`PoseCoder`.
 
     Args:
         backbone: as ``FasterRCNN`` (needs ``out_channels``).
         objects: the objects to detect; label ``k + 1`` is ``objects`` entry ``k``.
         num_classes: optional; if given it must be ``len(objects) + 1``. ``None`` if a
             ``box_predictor`` is passed.
-        pose_roi_pool, pose_head, pose_predictor: custom pose modules (defaults: a 14x14
-            ``MultiScaleRoIAlign`` on the box pooler's levels, :class:`PoseHead`,
-            :class:`PosePredictor`).
+        pose_roi_pool, pose_head, pose_predictor: custom pose modules (defaults: a
+            ``pose_roi_output_size`` square ``MultiScaleRoIAlign`` on the box pooler's levels,
+            :class:`PoseHead`, :class:`PosePredictor`).
+        pose_roi_output_size: side of the default pose RoI pooler's output (default 14). 7 makes
+            the branch about 3.5x cheaper per detection (the non-local block's affinity is
+            49x49 instead of 196x196); see ``benchmarks/results/`` for its accuracy and speed.
         rotation_repr: ``"quat"`` (default) or ``"6d"``.
         pose_parameterization: ``"roi"`` (default: codes in the RoI's virtual camera, the paper's
             normalization) or ``"direct"`` (egocentric rotation, image-plane offset and log depth,
@@ -313,6 +327,7 @@ class PoseRCNN(FasterRCNN):
         pose_roi_pool: Optional[nn.Module] = None,
         pose_head: Optional[nn.Module] = None,
         pose_predictor: Optional[nn.Module] = None,
+        pose_roi_output_size: int = 14,
         rotation_repr: str = "quat",
         pose_parameterization: str = "roi",
         non_local: bool = True,
@@ -355,6 +370,7 @@ class PoseRCNN(FasterRCNN):
             pose_roi_pool=pose_roi_pool,
             pose_head=pose_head,
             pose_predictor=pose_predictor,
+            pose_roi_output_size=pose_roi_output_size,
             rotation_repr=rotation_repr,
             pose_parameterization=pose_parameterization,
             non_local=non_local,
@@ -574,6 +590,7 @@ def add_pose_head(
     pose_roi_pool: Optional[nn.Module] = None,
     pose_head: Optional[nn.Module] = None,
     pose_predictor: Optional[nn.Module] = None,
+    pose_roi_output_size: int = 14,
     rotation_repr: str = "quat",
     pose_parameterization: str = "roi",
     non_local: bool = True,
@@ -634,6 +651,7 @@ def add_pose_head(
         pose_roi_pool=pose_roi_pool,
         pose_head=pose_head,
         pose_predictor=pose_predictor,
+        pose_roi_output_size=pose_roi_output_size,
         rotation_repr=rotation_repr,
         pose_parameterization=pose_parameterization,
         non_local=non_local,
