@@ -21,7 +21,9 @@ Variants, trained with the same data, seed and budget, evaluated with ``PoseEval
 6. ``roi_nl_scaled``, not in the paper: the full model with its non-local affinities divided by
    ``sqrt(d)`` (``non_local_scale=True``), run with every seed like 2-4;
 7. ``roi_nl_wide``, not in the paper: the full model with the library's default pose head
-   (256-channel convolutions, 1024 features) instead of a budget's narrower one, a capacity probe.
+   (256-channel convolutions, 1024 features) instead of a budget's narrower one, a capacity probe;
+8. ``roi_nl_7x7``, not in the paper: the full model on 7x7 pooled RoIs (``pose_roi_output_size=7``)
+   instead of 14x14, the cheaper head whose cost ``speed.py --pose-roi-output-size 7`` measures.
 
 The schedule of a budget (``BUDGETS``) is staged as the demo's: detector and pose head jointly,
 then the pose head alone on many jittered ground-truth RoIs (``docs/training.md``). Each run lives
@@ -93,12 +95,15 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # whether the head's capacity is why rotation underfits the training images. Only the pose
     # branch changes, so it starts from the same detector weights as every other variant.
     "roi_nl_wide": {"non_local": True, "model_kwargs": {"pose_head_channels": 256, "pose_representation_size": 1024}},
+    # Not in the paper: the full model on 7x7 pooled RoIs instead of 14x14, about 3.5x cheaper per
+    # detection (speed.py --pose-roi-output-size 7), to test what the cheaper head costs in accuracy.
+    "roi_nl_7x7": {"non_local": True, "model_kwargs": {"pose_roi_output_size": 7}},
 }
 #: Variants run with every seed (the comparison the targets ask a spread for); the others run
 #: with the first seed only.
 SEEDED_VARIANTS = ("direct", "roi", "roi_nl", "roi_nl_scaled")
 #: Run order within a seed: the comparison first.
-ORDER = ("roi_nl", "roi", "direct", "roi_nl_sym", "roi_nl_6d", "roi_nl_scaled", "roi_nl_wide")
+ORDER = ("roi_nl", "roi", "direct", "roi_nl_sym", "roi_nl_6d", "roi_nl_scaled", "roi_nl_wide", "roi_nl_7x7")
 #: The paper's full model (its detector stage is the shared one of a ``shared_detector`` budget).
 FULL_MODEL = "roi_nl"
 DETECTOR_WEIGHTS = "detector_weights.pt"
@@ -726,13 +731,15 @@ def target_checks(table: dict[str, dict[str, Any]]) -> list[str]:
                         is not None else "")
                      + (f"; median rotation error {rot_sc:.1f} deg vs roi's {rot_no:.1f}"
                         if rot_sc is not None and rot_no is not None else ""))
-    wide = table.get("roi_nl_wide", {})
-    if wide.get("median_rotation_error_deg", {}).get("mean") is not None and rot is not None:
+    for extra, what in (("roi_nl_wide", "the wide pose head"), ("roi_nl_7x7", "the 7x7 pooled pose head")):
+        row = table.get(extra, {})
+        if row.get("median_rotation_error_deg", {}).get("mean") is None or rot is None:
+            continue
         # An extra runs with the first seeds only, so it is compared with the full model on those.
-        n = wide["seeds"]
+        n = row["seeds"]
 
         def pair(k: str) -> tuple[float, float] | None:
-            w = wide.get(k, {}).get("values", [])[:n]
+            w = row.get(k, {}).get("values", [])[:n]
             f = table[full].get(k, {}).get("values", [])[:n]
             if len(w) < n or len(f) < n or any(v is None for v in (*w, *f)):
                 return None
@@ -740,12 +747,12 @@ def target_checks(table: dict[str, dict[str, Any]]) -> list[str]:
 
         parts = []
         for key, label, unit in (("median_rotation_error_deg", "median rotation error", " deg"),
-                                 (TRAIN_FIT, "on training images", " deg"), ("auc_add", "ADD AUC", "")):
+                                 (TRAIN_FIT, "on training images", " deg"), ("auc_add", "ADD AUC", ""),
+                                 ("auc_adds", "ADD-S AUC", "")):
             both = pair(key)
             if both is not None:
                 parts.append(f"{label} {both[0]:.1f}{unit} vs {both[1]:.1f}{unit}")
-        lines.append(f"- the wide pose head (not in the paper) against roi_nl on the same {n} seed(s): "
-                     + "; ".join(parts))
+        lines.append(f"- {what} (not in the paper) against roi_nl on the same {n} seed(s): " + "; ".join(parts))
     return lines
 
 

@@ -158,7 +158,8 @@ def test_plan_runs_the_comparison_with_every_seed_and_extras_once():
     acc = _load_module()
     plan = acc.planned_runs([0, 1], list(acc.VARIANTS))
     assert plan == [(0, "roi_nl"), (0, "roi"), (0, "direct"), (0, "roi_nl_sym"), (0, "roi_nl_6d"),
-                    (0, "roi_nl_scaled"), (0, "roi_nl_wide"), (1, "roi_nl"), (1, "roi"), (1, "direct"), (1, "roi_nl_scaled")]
+                    (0, "roi_nl_scaled"), (0, "roi_nl_wide"), (0, "roi_nl_7x7"), (1, "roi_nl"), (1, "roi"), (1, "direct"),
+                    (1, "roi_nl_scaled")]
     assert acc.planned_runs([3], ["direct"]) == [(3, "direct")]
 
 
@@ -248,6 +249,10 @@ def test_a_variant_adds_its_model_kwargs_to_the_budgets(tmp_path):
     shared = acc.BUDGETS["cpu-long"]["base"]["model_kwargs"]
     assert detector.model_kwargs == shared and detector.output.endswith("shared_detector")
     assert pose.model_kwargs == {**shared, "pose_head_channels": 256, "pose_representation_size": 1024}
+    detector, pose = acc._stage_configs("tabletop", "cpu-long", 0, "roi_nl_7x7", tmp_path, "cpu")
+    assert detector.model_kwargs == shared
+    assert pose.model_kwargs == {**shared, "pose_roi_output_size": 7}
+    assert pose.builder_kwargs()["pose_roi_output_size"] == 7
 
 
 @pytest.mark.slow
