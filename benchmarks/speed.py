@@ -43,6 +43,7 @@ Usage::
     python benchmarks/speed.py                          # all three backbones (20-30 min on 2 busy cores)
     python benchmarks/speed.py --backbones resnet18 --repeats 3
     python benchmarks/speed.py --quick --output /tmp/x  # tiny sizes, 1 repeat (the smoke test)
+    python benchmarks/speed.py --pose-roi-output-size 7 --output benchmarks/results/speed_roi7x7  # the 7x7 branch
 
 Prints a table (ratios first) and writes ``speed.json`` and ``speed.md`` to ``--output``
 (default ``benchmarks/results``).
@@ -144,6 +145,8 @@ def make_settings(args: argparse.Namespace) -> dict[str, Any]:
         raise ValueError(f"--repeats must be >= 1, instead got {args.repeats}")
     if args.warmup is not None and args.warmup < 0:
         raise ValueError(f"--warmup must be >= 0, instead got {args.warmup}")
+    if args.pose_roi_output_size < 1:
+        raise ValueError(f"--pose-roi-output-size must be >= 1, instead got {args.pose_roi_output_size}")
     if args.device == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda needs a CUDA device, instead torch.cuda.is_available() is False")
     width, height = (128, 96) if quick else (640, 480)
@@ -162,6 +165,7 @@ def make_settings(args: argparse.Namespace) -> dict[str, Any]:
         "num_objects": args.num_objects,
         "num_points": 64 if quick else 500,
         "coder_rois": 200 if quick else args.coder_rois,
+        "pose_roi_output_size": args.pose_roi_output_size,
         "coder_calls_per_round": 3 if quick else 10,
         "repeats": repeats,
         "warmup": args.warmup if args.warmup is not None else (0 if quick else 1),
@@ -273,6 +277,7 @@ def build_models(
 ) -> dict[str, nn.Module]:
     torch.manual_seed(0)
     detector = build_detector(backbone, objects, settings)
+    pose_kwargs = {"pose_roi_output_size": settings.get("pose_roi_output_size", 14), **pose_kwargs}
     models: dict[str, nn.Module] = {}
     if "fasterrcnn" in variants:
         models["fasterrcnn"] = detector
@@ -300,6 +305,7 @@ def builder_check(backbone: str, objects: ObjectSet, settings: dict[str, Any], m
         "box_detections_per_img": settings["detections_per_img"],
         "min_size": settings["detector"]["min_size"],
         "max_size": settings["detector"]["max_size"],
+        "pose_roi_output_size": settings.get("pose_roi_output_size", 14),
     }
     if backbone != "resnet18":
         kwargs["weights"] = None
@@ -725,26 +731,30 @@ HEAD_VARIANTS = {
     "non_local_channels=64": {"non_local_channels": 64},
     "conv_channels=128": {"conv_channels": 128},
     "sub_sample + conv_channels=128": {"non_local_sub_sample": True, "conv_channels": 128},
+    # The same default head on 7x7 pooled RoIs (pose_roi_output_size=7): its input is 4x smaller.
+    "7x7 RoIs (pose_roi_output_size=7)": {"resolution": 7},
 }
 
 
 def bench_pose_heads(settings: dict[str, Any], loads: list) -> dict[str, Any]:
-    """``PoseHead(256, 14, ...)`` alone, on ``(R, 256, 14, 14)`` pooled features: forward at
-    inference (``R = box_detections_per_img``) and forward + backward in training
-    (``R = pose_rois_per_image x batch``, PoseRoIHeads' cap)."""
+    """``PoseHead(256, S, ...)`` alone, on ``(R, 256, S, S)`` pooled features (``S`` 14, or a
+    variant's ``resolution``): forward at inference (``R = box_detections_per_img``) and forward +
+    backward in training (``R = pose_rois_per_image x batch``, PoseRoIHeads' cap)."""
     device = settings["device"]
     torch.manual_seed(0)
-    heads = {name: PoseHead(256, 14, **kw).to(device) for name, kw in HEAD_VARIANTS.items()}
+    sizes = {name: kw.get("resolution", 14) for name, kw in HEAD_VARIANTS.items()}
+    heads = {name: PoseHead(256, sizes[name], **{k: v for k, v in kw.items() if k != "resolution"}).to(device)
+             for name, kw in HEAD_VARIANTS.items()}
     r_inf = settings["detections_per_img"]
     r_train = 16 if settings["quick"] else 64 * settings["train_batch"]
-    x_inf = torch.randn(r_inf, 256, 14, 14, device=device)
-    x_train = torch.randn(r_train, 256, 14, 14, device=device)
+    x_inf = {S: torch.randn(r_inf, 256, S, S, device=device) for S in set(sizes.values())}
+    x_train = {S: torch.randn(r_train, 256, S, S, device=device) for S in set(sizes.values())}
 
     def infer(head: nn.Module) -> Callable[[], Any]:
         def run() -> Any:
             head.eval()
             with torch.inference_mode():
-                return head(x_inf)
+                return head(x_inf[head.resolution])
 
         return run
 
@@ -752,7 +762,7 @@ def bench_pose_heads(settings: dict[str, Any], loads: list) -> dict[str, Any]:
         def run() -> Any:
             head.train()
             head.zero_grad(set_to_none=True)
-            x = x_train.clone().requires_grad_(True)  # the pooled features carry a gradient to the FPN
+            x = x_train[head.resolution].clone().requires_grad_(True)  # the gradient reaches the FPN
             head(x).sum().backward()
 
         return run
@@ -771,6 +781,7 @@ def bench_pose_heads(settings: dict[str, Any], loads: list) -> dict[str, Any]:
     base = {mode: statistics.median(samples[mode][names[0]]) for mode in samples}
     for name in names:
         out["variants"][name] = {
+            "resolution": sizes[name],
             "parameters": sum(p.numel() for p in heads[name].parameters()),
             **{f"{mode}_ms": 1e3 * statistics.median(samples[mode][name]) for mode in samples},
             **{f"{mode}_vs_default": statistics.median(samples[mode][name]) / base[mode] for mode in samples},
@@ -1432,6 +1443,7 @@ def _load_reading(result: dict[str, Any]) -> str:
 def write_markdown(result: dict[str, Any], path: Path) -> None:
     s, m, g = result["settings"], result["machine"], result["git"]
     loads = result["load_average"]
+    pooled = s.get("pose_roi_output_size", 14)  # absent from results written before the option
     lines = [
         "# Speed of the pose branch (`benchmarks/speed.py`)",
         "",
@@ -1449,8 +1461,9 @@ def write_markdown(result: dict[str, Any], path: Path) -> None:
         f"({s['num_objects'] + 1} classes), `weights=None, weights_backbone=None`, `box_score_thresh=0.0`, "
         f"`box_detections_per_img={s['detections_per_img']}` (and {s['few_detections_per_img']} in the "
         f"few-detection row), training batch {s['train_batch']} with {s['objects_per_image']} objects per image, "
-        f"SGD lr {s['lr']}; median of {', '.join(f'{b} {n}' for b, n in s['repeats'].items())} interleaved rounds "
-        f"after {s['warmup']} warm-up round(s). Ratios are medians of per-round ratios of wall times "
+        f"SGD lr {s['lr']}, pose RoIs pooled {pooled}x{pooled} (`pose_roi_output_size`); median of "
+        f"{', '.join(f'{b} {n}' for b, n in s['repeats'].items())} interleaved rounds after {s['warmup']} "
+        "warm-up round(s). Ratios are medians of per-round ratios of wall times "
         "(each round times the three models back to back, in a rotated order); the CPU-time ratio is the "
         "same for process CPU time, which the other jobs on the machine disturb less. The in-call estimate "
         "times the pose branch inside each `posercnn` call (from its RoI pooling to its decoding) and gives "
@@ -1481,10 +1494,7 @@ def write_markdown(result: dict[str, Any], path: Path) -> None:
             "",
             "One call of `posercnn` under `torch.profiler`, each layer in a labelled range; backward "
             "nodes are charged to the layer whose forward op created them (autograd sequence numbers). "
-            "Pose-branch layers in bold. The non-local block is `NonLocalBlock2d(256, 128)` on the 14x14 "
-            "pooled map (three 1x1 convolutions to 128 channels, a 196x196 affinity and softmax per RoI, a "
-            "1x1 convolution back to 256 + BatchNorm); `pose_head.convs` are two 3x3 stride-2 "
-            "256-channel convolutions (14 -> 7 -> 4); `pose_head.fc` is 4096 -> 1024.",
+            "Pose-branch layers in bold. " + _branch_shape_text(result["settings"].get("pose_roi_output_size", 14)),
             *_profile_lines(result["profile"]),
         ]
     if result.get("pose_heads"):
@@ -1523,14 +1533,16 @@ def analysis(result: dict[str, Any]) -> list[str]:
             "",
             "Inference: the pose branch runs once per *final detection*. With `box_score_thresh=0.0` an untrained "
             f"detector keeps `box_detections_per_img={result['settings']['detections_per_img']}` per image, and the "
-            "branch's per-RoI work (14x14 RoIAlign, non-local block ~36 MMAC, two strided 3x3 convolutions ~38 MMAC, "
-            "FC ~4 MMAC, per `PoseHead`'s docstring) times 100 is several GMAC per image, a large fraction of a "
+            "branch's per-RoI work ("
+            + _per_roi_work_text(result["settings"].get("pose_roi_output_size", 14))
+            + ") times 100 is several hundred MMAC to several GMAC per image, a large fraction of a "
             "detector at 640x480. The overhead is linear in the detection count"
             + (f": at {few[0]['detections_per_image'][0]} detections per image it is {few_txt}" if few else "")
             + ". Fixes, all in `torchvision_pose/models`:",
             "  1. run the branch only on detections that will be used: a `pose_score_thresh` and/or a "
             "`pose_detections_per_img` cap in `PoseRoIHeads` (pose datasets have < 10 objects per image);",
-            "  2. a cheaper per-RoI head (existing `PoseHead` arguments, measured in the PoseHead table above, "
+            "  2. a cheaper per-RoI head (`pose_roi_output_size=7`, `speed.py --pose-roi-output-size 7`, or "
+            "`PoseHead` arguments, measured in the PoseHead table above, "
             "inference time relative to the default head at equal RoI count: " + _head_summary(result) + ").",
         ]
     den = [(b, d) for b, d in (result.get("denormals") or {}).items()
@@ -1620,6 +1632,29 @@ def _denormal_lines(den: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _branch_shape_text(size: int) -> str:
+    """The default pose branch's layers at pooled size ``size`` (the profile's legend)."""
+    conv1 = (size + 1) // 2
+    conv2 = (conv1 + 1) // 2
+    n = size * size
+    return (f"The non-local block is `NonLocalBlock2d(256, 128)` on the {size}x{size} pooled map (three 1x1 "
+            f"convolutions to 128 channels, a {n}x{n} affinity and softmax per RoI, a 1x1 convolution back to 256 + "
+            f"BatchNorm); `pose_head.convs` are two 3x3 stride-2 256-channel convolutions ({size} -> {conv1} -> "
+            f"{conv2}); `pose_head.fc` is {256 * conv2 * conv2} -> 1024.")
+
+
+def _per_roi_work_text(size: int) -> str:
+    """Multiply-adds per RoI of the default branch at pooled size ``size`` (closed form of its layers)."""
+    conv1 = (size + 1) // 2
+    conv2 = (conv1 + 1) // 2
+    n = size * size
+    non_local = (3 * 256 * 128 * n + 2 * n * n * 128 + 128 * 256 * n) / 1e6
+    convs = 9 * 256 * 256 * (conv1 * conv1 + conv2 * conv2) / 1e6
+    fc = 256 * conv2 * conv2 * 1024 / 1e6
+    return (f"{size}x{size} RoIAlign, non-local block ~{non_local:.0f} MMAC, two strided 3x3 convolutions "
+            f"~{convs:.0f} MMAC, FC ~{fc:.0f} MMAC")
+
+
 def _head_summary(result: dict[str, Any]) -> str:
     heads = (result.get("pose_heads") or {}).get("variants", {})
     parts = [f"`{name}` {d['inference_vs_default']:.2f}x" for name, d in list(heads.items())[1:]]
@@ -1633,7 +1668,8 @@ def _head_lines(heads: dict[str, Any]) -> list[str]:
         "",
         f"`PoseHead(256, 14, ...)` alone on `({heads['inference_rois']}, 256, 14, 14)` features (inference "
         f"forward) and `({heads['training_rois']}, 256, 14, 14)` (training forward + backward, the "
-        "`pose_rois_per_image` cap x batch), interleaved medians:",
+        "`pose_rois_per_image` cap x batch), interleaved medians; a row with another pooled size S "
+        "(`resolution` in speed.json) is `PoseHead(256, S)` on `(R, 256, S, S)`:",
         "",
         "| head | parameters | inference ms | vs default | training ms | vs default |",
         "| --- | ---: | ---: | ---: | ---: | ---: |",
@@ -1678,6 +1714,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--objects-per-image", type=int, default=4)
     p.add_argument("--num-objects", type=int, default=21)
     p.add_argument("--coder-rois", type=int, default=10000)
+    p.add_argument("--pose-roi-output-size", type=int, default=14,
+                   help="the pose branch's pooled RoI size, add_pose_head(pose_roi_output_size=...) (default 14; "
+                        "7 is the cheaper head)")
     p.add_argument("--flush-denormal", action="store_true",
                    help="torch.set_flush_denormal(True) for the whole run (default off, as for a user)")
     p.add_argument("--skip-profile", action="store_true")

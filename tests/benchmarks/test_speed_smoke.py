@@ -103,6 +103,10 @@ def test_every_measurement_has_all_models(quick_result):
     for backbone in result["settings"]["backbones"]:
         parts = result["profile"][backbone]["inference"]["parts"]
         assert {"backbone", "pose_head.non_local", "pose_roi_pool"} <= set(parts)
+    assert result["settings"]["pose_roi_output_size"] == 14
+    heads = result["pose_heads"]["variants"]
+    assert heads["7x7 RoIs (pose_roi_output_size=7)"]["resolution"] == 7
+    assert heads["default (non-local 128 ch, convs 256 ch)"]["resolution"] == 14
 
 
 @pytest.mark.slow
@@ -147,3 +151,23 @@ def test_a_quick_run_never_writes_into_the_committed_results():
     assert quick != results and quick.is_dir() and not any(quick.iterdir())
     quick.rmdir()
     assert speed.output_folder(speed.parse_args(["--quick", "--output", str(results)])) == results  # asked for
+
+
+def test_pose_roi_output_size_reaches_every_pose_model_and_the_builder_check():
+    # --pose-roi-output-size builds both pose variants (and the builder they are checked against)
+    # with that pooler, so a 7x7 run times the 7x7 branch and still compares like with like.
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("speed_benchmark", SCRIPT)
+    speed = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(speed)
+    settings = speed.make_settings(speed.parse_args(["--quick", "--pose-roi-output-size", "7"]))
+    assert settings["pose_roi_output_size"] == 7
+    objects = speed.make_objects(settings)
+    models = speed.build_models("resnet18", objects, settings)
+    for name in ("posercnn", "posercnn_no_nl"):
+        assert models[name].roi_heads.pose_roi_pool.output_size == (7, 7)
+        assert models[name].roi_heads.pose_head.resolution == 7
+    assert speed.builder_check("resnet18", objects, settings, models["posercnn"])["same_state_dict_shapes"]
+    with pytest.raises(ValueError, match="--pose-roi-output-size must be >= 1, instead got 0"):
+        speed.make_settings(speed.parse_args(["--pose-roi-output-size", "0"]))
