@@ -143,11 +143,11 @@ def _build_pose_branch(
     """The pose-branch keyword arguments of :class:`PoseRoIHeads`, with the default modules."""
     size = pose_roi_output_size
     if isinstance(size, bool) or not isinstance(size, int) or size < 1:
-        raise ValueError(f"pose_roi_output_size must be a positive int, instead got {pose_roi_output_size!r}")
-    if pose_roi_output_size != 14 and (pose_roi_pool is not None or box_only_pose):
+        raise ValueError(f"pose_roi_output_size must be a positive int, instead got {size!r}")
+    if size != 14 and (pose_roi_pool is not None or box_only_pose):
         given = "box_only_pose=True" if box_only_pose else f"a given pose_roi_pool ({type(pose_roi_pool).__name__})"
-        raise ValueError(f"pose_roi_output_size={pose_roi_output_size} sizes the default pose RoI pooler, instead "
-                         f"got {given}; set the given pooler's output_size instead")
+        raise ValueError(f"pose_roi_output_size={size} sizes the default pose RoI pooler, instead got {given}; "
+                         "set the given pooler's output_size instead")
     coder = PoseCoder(rotation_repr, pose_parameterization)
     head_scales = isinstance(pose_head, PoseHead) and pose_head.has_non_local and pose_head.non_local.use_scale
     if non_local_scale and (box_only_pose or (pose_head is not None and not head_scales)):
@@ -168,9 +168,7 @@ def _build_pose_branch(
         pose_head = nn.Flatten(start_dim=1)
         pose_predictor = BoxOnlyPosePredictor(coder.rotation_dim)
     if pose_roi_pool is None:
-        pose_roi_pool = MultiScaleRoIAlign(
-            featmap_names=featmap_names, output_size=pose_roi_output_size, sampling_ratio=2
-        )
+        pose_roi_pool = MultiScaleRoIAlign(featmap_names=featmap_names, output_size=size, sampling_ratio=2)
     if pose_head is None:
         output_size = getattr(pose_roi_pool, "output_size", (14, 14))
         resolution = output_size[0] if isinstance(output_size, (tuple, list)) else int(output_size)
