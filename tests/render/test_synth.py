@@ -181,6 +181,20 @@ class TestDeterminismAndResume:
         with pytest.raises(ValueError, match="seed differ"):
             generate_bop_dataset(copy, demo_meshes(), **{**SETTINGS, "seed": 4})
 
+    def test_resume_of_a_split_from_another_generator_version_is_refused(self, dataset, tmp_path):
+        # Images sampled by an older generator (other scenes for the same seed) must not be
+        # mixed with new ones; regenerating is allowed.
+        root, _ = dataset
+        copy = tmp_path / "ds"
+        shutil.copytree(root, copy)
+        manifest = copy / "tvpose_synth_train_pbr.json"
+        (manifest).write_text(json.dumps({**_json(manifest), "format": 1}))
+        with pytest.raises(ValueError, match=r"written by another version of the generator \(format 1, this one "
+                                             r"writes 2\).*resume=False \(tvpose synth --no-resume\)"):
+            generate_bop_dataset(copy, demo_meshes(), **SETTINGS)
+        r = generate_bop_dataset(copy, demo_meshes(), resume=False, **SETTINGS)
+        assert r.num_rendered == NUM and _json(manifest)["format"] == 2
+
     def test_a_split_of_another_camera_or_object_set_is_refused(self, dataset, tmp_path):
         # The splits of one dataset share camera.json and models/: a second split rendered with
         # another camera would replace them under the first one (whose images then fail to load).

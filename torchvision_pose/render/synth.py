@@ -66,7 +66,11 @@ from torchvision_pose.render.scenes import SAMPLERS, SceneObject
 
 __all__ = ["generate_bop_dataset", "SynthResult"]
 
-_FORMAT_VERSION = 1
+# What a split's images are for given settings and seed; a resume across versions would mix them.
+# 2: the tabletop sampler drops the objects its camera does not see (27f9637, 905c3a4), visibility is
+# computed from the depth as the PNG holds it (3a69888), discrete and continuous symmetries are
+# composed (5729846).
+_FORMAT_VERSION = 2
 _PARTS = ".tvpose_parts"  # per-image records, inside each scene folder until merged
 _FLUSH_EVERY = 200  # merge records into the scene JSON files this often
 
@@ -732,6 +736,12 @@ def generate_bop_dataset(
     if manifest_path.exists():
         old = _read_json(manifest_path)
         if resume:
+            if old.get("format") != cfg["format"]:
+                raise ValueError(
+                    f"{root} holds a '{split}' split written by another version of the generator (format "
+                    f"{old.get('format')!r}, this one writes {cfg['format']}), whose images would not match the ones "
+                    "rendered now: regenerate it with resume=False (tvpose synth --no-resume), or use another out_dir"
+                )
             diff = sorted(k for k in set(old) | set(cfg) if k not in ("backend",) and old.get(k) != cfg.get(k))
             if diff:
                 raise ValueError(
