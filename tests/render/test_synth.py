@@ -181,17 +181,23 @@ class TestDeterminismAndResume:
         with pytest.raises(ValueError, match="seed differ"):
             generate_bop_dataset(copy, demo_meshes(), **{**SETTINGS, "seed": 4})
 
-    def test_resume_of_a_split_from_another_generator_version_is_refused(self, dataset, tmp_path):
-        # Images sampled by an older generator (other scenes for the same seed) must not be
-        # mixed with new ones; regenerating is allowed.
+    def test_a_split_from_another_generator_version_is_reused_only_when_complete(self, dataset, tmp_path):
+        # An older generator drew other images for the same seed: a complete split is reused as it
+        # is (a training run's data stays the data its checkpoints saw), with a warning and its own
+        # format kept; rendering the missing images of an incomplete one would mix two draws.
         root, _ = dataset
         copy = tmp_path / "ds"
         shutil.copytree(root, copy)
         manifest = copy / "tvpose_synth_train_pbr.json"
-        (manifest).write_text(json.dumps({**_json(manifest), "format": 1}))
+        manifest.write_text(json.dumps({**_json(manifest), "format": 1}))
+        with pytest.warns(UserWarning, match=r"reusing the complete 'train_pbr' split written by format 1"):
+            r = generate_bop_dataset(copy, demo_meshes(), **SETTINGS)
+        assert (r.num_rendered, r.num_skipped) == (0, NUM)
+        assert _files(copy) == _files(root) and _json(manifest)["format"] == 1
         with pytest.raises(ValueError, match=r"written by another version of the generator \(format 1, this one "
-                                             r"writes 2\).*resume=False \(tvpose synth --no-resume\)"):
-            generate_bop_dataset(copy, demo_meshes(), **SETTINGS)
+                                             rf"writes 2\) and lacks 1 of the {NUM + 1} images asked for"):
+            generate_bop_dataset(copy, demo_meshes(), **{**SETTINGS, "num_images": NUM + 1})
+        assert _files(copy) == _files(root)
         r = generate_bop_dataset(copy, demo_meshes(), resume=False, **SETTINGS)
         assert r.num_rendered == NUM and _json(manifest)["format"] == 2
 

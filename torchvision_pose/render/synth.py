@@ -733,16 +733,13 @@ def generate_bop_dataset(
         ],
     }
     manifest_path = root / f"tvpose_synth_{split}.json"
+    other_format = None  # the format of a split written by another version of the generator
     if manifest_path.exists():
         old = _read_json(manifest_path)
         if resume:
-            if old.get("format") != cfg["format"]:
-                raise ValueError(
-                    f"{root} holds a '{split}' split written by another version of the generator (format "
-                    f"{old.get('format')!r}, this one writes {cfg['format']}), whose images would not match the ones "
-                    "rendered now: regenerate it with resume=False (tvpose synth --no-resume), or use another out_dir"
-                )
-            diff = sorted(k for k in set(old) | set(cfg) if k not in ("backend",) and old.get(k) != cfg.get(k))
+            other_format = old.get("format") if old.get("format") != cfg["format"] else None
+            ignored = ("backend", "format")
+            diff = sorted(k for k in set(old) | set(cfg) if k not in ignored and old.get(k) != cfg.get(k))
             if diff:
                 raise ValueError(
                     f"{root} holds a '{split}' split generated with other settings ({', '.join(diff)} differ); "
@@ -769,6 +766,20 @@ def generate_bop_dataset(
                 f"would keep them all: ask for {held} (or more), regenerate with resume=False (tvpose synth "
                 f"--no-resume), or use another out_dir"
             )
+    if other_format is not None:
+        missing = [n for n in range(num_images) if (n % images_per_scene) not in done.get(n // images_per_scene, set())]
+        if missing:
+            raise ValueError(
+                f"{root} holds a '{split}' split written by another version of the generator (format "
+                f"{other_format!r}, this one writes {cfg['format']}) and lacks {len(missing)} of the {num_images} "
+                "images asked for, which would be drawn differently: regenerate it with resume=False (tvpose synth "
+                "--no-resume; a training run's --synthetic-* data: another --data folder), or use another out_dir"
+            )
+        # Complete: nothing is drawn, so the split is reused as it is, and its manifest keeps its format.
+        warnings.warn(f"{root}: reusing the complete '{split}' split written by format {other_format!r} of the "
+                      f"generator (this one writes {cfg['format']}); its images stay as they were drawn then",
+                      stacklevel=2)
+        cfg["format"] = other_format
 
     render_meshes = [RenderMesh.from_trimesh(m) for m in meshes]
     scene_objects = [SceneObject.from_mesh(m, rest_poses=sampler == "tabletop") for m in meshes]
