@@ -139,19 +139,24 @@ class TestTraining:
         assert model.roi_heads.pose_head(pooled).shape[0] == 2
         assert tiny_model(objects).roi_heads.pose_roi_pool.output_size == (14, 14)
 
-    @pytest.mark.parametrize("size", [0, -3, 7.0, True, "7"])
+    @pytest.mark.parametrize("size", [0, -3, 7.0, True, "7"])  # None is valid: the default 14
     def test_pose_roi_output_size_refuses_bad_values(self, objects, size):
-        with pytest.raises(ValueError, match=rf"pose_roi_output_size must be a positive int, instead got {size!r}"):
+        with pytest.raises(ValueError, match=rf"pose_roi_output_size must be a positive int or None, instead got "
+                                             rf"{size!r}"):
             tiny_model(objects, pose_roi_output_size=size)
 
     def test_pose_roi_output_size_is_never_dropped(self, objects):
         # Like non_local_scale: it configures the default pooler only, so with a given pooler or the
         # box-only head it would be silently lost.
         with pytest.raises(ValueError, match=r"pose_roi_output_size=7 sizes the default pose RoI pooler, instead got "
-                                             r"box_only_pose=True"):
+                                             r"box_only_pose=True, which pools 1x1"):
             tiny_model(objects, box_only_pose=True, pose_roi_output_size=7)
-        with pytest.raises(ValueError, match=r"instead got a given pose_roi_pool \(MultiScaleRoIAlign\)"):
-            tiny_model(objects, pose_roi_pool=MultiScaleRoIAlign(["0"], 7, 2), pose_roi_output_size=7)
+        for size in (7, 14):  # 14 too: given explicitly it must not be ignored either
+            with pytest.raises(ValueError, match=rf"pose_roi_output_size={size} sizes the default pose RoI pooler, "
+                                                 r"instead got a given pose_roi_pool \(MultiScaleRoIAlign\); set its "
+                                                 r"output_size instead"):
+                tiny_model(objects, pose_roi_pool=MultiScaleRoIAlign(["0"], 7, 2), pose_roi_output_size=size)
+        assert tiny_model(objects, pose_roi_output_size=None).roi_heads.pose_roi_pool.output_size == (14, 14)
 
     def test_direct_parameterization_reaches_the_loss_and_the_decoder(self, objects):
         # The same weights give another loss and other poses when only the parameterization

@@ -46,7 +46,8 @@ class PoseHead(nn.Module):
 
     Layers: an optional :class:`~torchvision_pose.ops.NonLocalBlock2d` on the pooled map (the
     paper's self-attention "after the RoI pooling"), then ``num_convs`` 3x3 convolutions of stride 2
-    (14x14 -> 7x7 -> 4x4), then one fully connected layer with ReLU.
+    (each halves the side, rounding up: 14x14 -> 7x7 -> 4x4 at the default ``S = 14``), then one
+    fully connected layer with ReLU.
 
     Why this shape (cost, for the default 256-channel FPN, 14x14 pooling, ``inter_channels=128``):
     about 36 MMAC (multiply-adds) per RoI for the non-local block, 38 MMAC for the two strided
@@ -55,12 +56,15 @@ class PoseHead(nn.Module):
     pose datasets): 100 detections add ~8 GMAC, against the 134 GFLOPS torchvision lists for its
     ResNet-50-FPN Faster R-CNN at 800 px (about 6 % if that count is multiply-adds, 3 % if not),
     and 10 detections under 1 %. In training it runs on at most ``pose_rois_per_image`` RoIs per
-    image (64 by default: ~5 GMAC forward, against ~134 for the detector). These are estimates
-    from layer sizes; latency is for a benchmark script to measure. The strided convolutions shrink the map before the
-    FC layer, which keeps the head far lighter than Mask R-CNN's (four 256-channel convolutions at
-    14x14, ~460 MMAC per RoI). The box head's pooled 7x7 features are not reused: at inference the
-    box head sees the proposals, not the refined detections the pose must be read from, and a
-    non-local block on 7x7 has little to attend over.
+    image (64 by default: ~5 GMAC forward, against ~134 for the detector). At ``S = 7``
+    (``PoseRCNN(pose_roi_output_size=7)``) the same layers take about 7, 12 and 1 MMAC, ~20 in all.
+    These are estimates from layer sizes; latency is for a benchmark script to measure
+    (``benchmarks/speed.py``). The strided convolutions shrink the map before the FC layer, which
+    keeps the head far lighter than Mask R-CNN's (four 256-channel convolutions at 14x14, ~460
+    MMAC per RoI). The box head's pooled 7x7 features are not reused: at inference the
+    box head sees the proposals, not the refined detections the pose must be read from; and the
+    paper's block attends over a 14x14 map (at 7x7 it has 49 positions to attend over, whose
+    effect on accuracy ``benchmarks/accuracy.py``'s ``roi_nl_7x7`` variant measures).
 
     Args:
         in_channels: channels ``C`` of the pooled features (the FPN's ``out_channels``).

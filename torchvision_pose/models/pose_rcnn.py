@@ -129,7 +129,7 @@ def _build_pose_branch(
     pose_roi_pool: Optional[nn.Module],
     pose_head: Optional[nn.Module],
     pose_predictor: Optional[nn.Module],
-    pose_roi_output_size: int,
+    pose_roi_output_size: Optional[int],
     rotation_repr: str,
     pose_parameterization: str,
     non_local: bool,
@@ -142,12 +142,14 @@ def _build_pose_branch(
 ) -> dict[str, Any]:
     """The pose-branch keyword arguments of :class:`PoseRoIHeads`, with the default modules."""
     size = pose_roi_output_size
-    if isinstance(size, bool) or not isinstance(size, int) or size < 1:
-        raise ValueError(f"pose_roi_output_size must be a positive int, instead got {size!r}")
-    if size != 14 and (pose_roi_pool is not None or box_only_pose):
-        given = "box_only_pose=True" if box_only_pose else f"a given pose_roi_pool ({type(pose_roi_pool).__name__})"
-        raise ValueError(f"pose_roi_output_size={size} sizes the default pose RoI pooler, instead got {given}; "
-                         "set the given pooler's output_size instead")
+    if size is not None and (isinstance(size, bool) or not isinstance(size, int) or size < 1):
+        raise ValueError(f"pose_roi_output_size must be a positive int or None, instead got {size!r}")
+    if size is not None and box_only_pose:
+        raise ValueError(f"pose_roi_output_size={size} sizes the default pose RoI pooler, instead got "
+                         "box_only_pose=True, which pools 1x1 and uses no feature; leave pose_roi_output_size unset")
+    if size is not None and pose_roi_pool is not None:
+        raise ValueError(f"pose_roi_output_size={size} sizes the default pose RoI pooler, instead got a given "
+                         f"pose_roi_pool ({type(pose_roi_pool).__name__}); set its output_size instead")
     coder = PoseCoder(rotation_repr, pose_parameterization)
     head_scales = isinstance(pose_head, PoseHead) and pose_head.has_non_local and pose_head.non_local.use_scale
     if non_local_scale and (box_only_pose or (pose_head is not None and not head_scales)):
@@ -168,7 +170,7 @@ def _build_pose_branch(
         pose_head = nn.Flatten(start_dim=1)
         pose_predictor = BoxOnlyPosePredictor(coder.rotation_dim)
     if pose_roi_pool is None:
-        pose_roi_pool = MultiScaleRoIAlign(featmap_names=featmap_names, output_size=size, sampling_ratio=2)
+        pose_roi_pool = MultiScaleRoIAlign(featmap_names=featmap_names, output_size=size or 14, sampling_ratio=2)
     if pose_head is None:
         output_size = getattr(pose_roi_pool, "output_size", (14, 14))
         resolution = output_size[0] if isinstance(output_size, (tuple, list)) else int(output_size)
@@ -284,9 +286,9 @@ class PoseRCNN(FasterRCNN):
         pose_roi_pool, pose_head, pose_predictor: custom pose modules (defaults: a
             ``pose_roi_output_size`` square ``MultiScaleRoIAlign`` on the box pooler's levels,
             :class:`PoseHead`, :class:`PosePredictor`).
-        pose_roi_output_size: side of the default pose RoI pooler's output (default 14). 7 makes
-            the branch about 3.5x cheaper per detection (the non-local block's affinity is
-            49x49 instead of 196x196); see ``benchmarks/results/`` for its accuracy and speed.
+        pose_roi_output_size: side of the default pose RoI pooler's output (``None``: 14). 7
+            takes about a quarter of the multiply-adds per detection (20 against 78 MMAC: the
+            non-local block's affinity is 49x49 instead of 196x196; :class:`PoseHead`).
         rotation_repr: ``"quat"`` (default) or ``"6d"``.
         pose_parameterization: ``"roi"`` (default: codes in the RoI's virtual camera, the paper's
             normalization) or ``"direct"`` (egocentric rotation, image-plane offset and log depth,
@@ -325,7 +327,7 @@ class PoseRCNN(FasterRCNN):
         pose_roi_pool: Optional[nn.Module] = None,
         pose_head: Optional[nn.Module] = None,
         pose_predictor: Optional[nn.Module] = None,
-        pose_roi_output_size: int = 14,
+        pose_roi_output_size: Optional[int] = None,
         rotation_repr: str = "quat",
         pose_parameterization: str = "roi",
         non_local: bool = True,
@@ -588,7 +590,7 @@ def add_pose_head(
     pose_roi_pool: Optional[nn.Module] = None,
     pose_head: Optional[nn.Module] = None,
     pose_predictor: Optional[nn.Module] = None,
-    pose_roi_output_size: int = 14,
+    pose_roi_output_size: Optional[int] = None,
     rotation_repr: str = "quat",
     pose_parameterization: str = "roi",
     non_local: bool = True,
