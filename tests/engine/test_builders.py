@@ -21,11 +21,13 @@ def test_unknown_builder_is_refused():
         build_model("os.system", _objects())
 
 
-def test_rebuilt_from_a_checkpoint_gives_the_same_outputs():
+@pytest.mark.parametrize("kw", [KW, {**KW, "pose_roi_output_size": 7}], ids=["default", "roi_7x7"])
+def test_rebuilt_from_a_checkpoint_gives_the_same_outputs(kw):
     torch.manual_seed(0)
-    model = build_model("posercnn_resnet18_fpn", _objects(), KW).eval()
-    ckpt = make_checkpoint(model, builder="posercnn_resnet18_fpn", builder_kwargs=KW, objects=_objects())
+    model = build_model("posercnn_resnet18_fpn", _objects(), kw).eval()
+    ckpt = make_checkpoint(model, builder="posercnn_resnet18_fpn", builder_kwargs=kw, objects=_objects())
     again = model_from_checkpoint(ckpt)
+    assert again.roi_heads.pose_roi_pool.output_size == model.roi_heads.pose_roi_pool.output_size
     image, K = torch.rand(3, 48, 64), torch.tensor([[60.0, 0, 32], [0, 60, 24], [0, 0, 1]])
     with torch.no_grad():
         a, b = model([image], intrinsics=K)[0], again([image], intrinsics=K)[0]

@@ -158,9 +158,25 @@ def test_checkpoint_from_before_non_local_scale_reads_as_unscaled():
 def test_checkpoint_from_before_pose_roi_output_size_reads_as_14():
     ckpt = _ckpt(rotation="quat")
     assert "pose_roi_output_size" not in ckpt["builder_kwargs"]
-    check_compatible(ckpt, builder_kwargs={**ckpt["builder_kwargs"], "pose_roi_output_size": 14})
+    for same in (14, None):
+        check_compatible(ckpt, builder_kwargs={**ckpt["builder_kwargs"], "pose_roi_output_size": same})
     with pytest.raises(IncompatibleCheckpointError, match="pose_roi_output_size=14 instead of 7"):
         check_compatible(ckpt, builder_kwargs={**ckpt["builder_kwargs"], "pose_roi_output_size": 7})
+
+
+def test_an_added_argument_given_as_its_default_matches_it_left_unset():
+    # Both ways round: a checkpoint that records the default explicitly matches a config that
+    # leaves it out, and a None that stands for the default matches the default.
+    ckpt = _ckpt(rotation="quat")
+    plain = dict(ckpt["builder_kwargs"])
+    explicit = {**ckpt, "builder_kwargs": {**plain, "non_local_scale": False, "pose_roi_output_size": 14}}
+    check_compatible(explicit, builder_kwargs=plain)
+    check_compatible(explicit, builder_kwargs={**plain, "pose_roi_output_size": None})
+    with pytest.raises(IncompatibleCheckpointError, match="non_local_scale=False instead of True"):
+        check_compatible(explicit, builder_kwargs={**plain, "non_local_scale": True})
+    seven = {**ckpt, "builder_kwargs": {**plain, "pose_roi_output_size": 7}}
+    with pytest.raises(IncompatibleCheckpointError, match="pose_roi_output_size=7 instead of 14"):
+        check_compatible(seven, builder_kwargs=plain)
 
 
 def test_rng_state_round_trip_through_a_file(tmp_path):

@@ -331,7 +331,10 @@ _SETTINGS = frozenset({
 
 # Architecture arguments added after checkpoints were first written: a checkpoint without one was
 # built with this value.
+# (Filled in on both sides: a value given explicitly equals the default left unset.)
 _ADDED_ARCHITECTURE_DEFAULTS = {"pose_parameterization": "roi", "non_local_scale": False, "pose_roi_output_size": 14}
+# Architecture arguments whose None stands for a value.
+_NONE_MEANS = {"pose_roi_output_size": 14}
 
 
 def is_architecture_argument(name: str) -> bool:
@@ -368,9 +371,12 @@ def check_compatible(
     if builder_kwargs is not None:
         have = {k: v for k, v in checkpoint["builder_kwargs"].items() if is_architecture_argument(k)}
         want = {k: v for k, v in builder_kwargs.items() if is_architecture_argument(k)}
+        for kwargs in (have, want):
+            kwargs.update({k: v for k, v in _NONE_MEANS.items() if k in kwargs and kwargs[k] is None})
         for key, default in _ADDED_ARCHITECTURE_DEFAULTS.items():
-            if key in want and key not in have:
-                have[key] = default
+            if key in want or key in have:
+                have.setdefault(key, default)
+                want.setdefault(key, default)
         for key in sorted(set(have) | set(want)):
             if key not in have:
                 diffs.append(f"builder argument {key} unset instead of {want[key]!r}")
