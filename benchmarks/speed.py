@@ -1534,9 +1534,9 @@ def analysis(result: dict[str, Any]) -> list[str]:
             "Inference: the pose branch runs once per *final detection*. With `box_score_thresh=0.0` an untrained "
             f"detector keeps `box_detections_per_img={result['settings']['detections_per_img']}` per image, and the "
             "branch's per-RoI work ("
-            + _per_roi_work_text(result["settings"].get("pose_roi_output_size", 14))
-            + ") times 100 is several hundred MMAC to several GMAC per image, a large fraction of a "
-            "detector at 640x480. The overhead is linear in the detection count"
+            + _per_roi_work_text(result["settings"].get("pose_roi_output_size", 14), default_dets)
+            + ", per `PoseHead`'s layers), a large fraction of a detector at 640x480. The overhead is linear in "
+            "the detection count"
             + (f": at {few[0]['detections_per_image'][0]} detections per image it is {few_txt}" if few else "")
             + ". Fixes, all in `torchvision_pose/models`:",
             "  1. run the branch only on detections that will be used: a `pose_score_thresh` and/or a "
@@ -1643,16 +1643,19 @@ def _branch_shape_text(size: int) -> str:
             f"{conv2}); `pose_head.fc` is {256 * conv2 * conv2} -> 1024.")
 
 
-def _per_roi_work_text(size: int) -> str:
-    """Multiply-adds per RoI of the default branch at pooled size ``size`` (closed form of its layers)."""
+def _per_roi_work_text(size: int, detections: int) -> str:
+    """Multiply-adds per RoI of the default branch at pooled size ``size`` (closed form of its
+    layers), and for ``detections`` RoIs."""
     conv1 = (size + 1) // 2
     conv2 = (conv1 + 1) // 2
     n = size * size
     non_local = (3 * 256 * 128 * n + 2 * n * n * 128 + 128 * 256 * n) / 1e6
     convs = 9 * 256 * 256 * (conv1 * conv1 + conv2 * conv2) / 1e6
     fc = 256 * conv2 * conv2 * 1024 / 1e6
+    total = non_local + convs + fc
     return (f"{size}x{size} RoIAlign, non-local block ~{non_local:.0f} MMAC, two strided 3x3 convolutions "
-            f"~{convs:.0f} MMAC, FC ~{fc:.0f} MMAC")
+            f"~{convs:.0f} MMAC, FC ~{fc:.0f} MMAC: ~{total:.0f} MMAC per RoI, ~{total * detections / 1e3:.1f} "
+            f"GMAC for {detections} detections")
 
 
 def _head_summary(result: dict[str, Any]) -> str:

@@ -158,8 +158,8 @@ def test_plan_runs_the_comparison_with_every_seed_and_extras_once():
     acc = _load_module()
     plan = acc.planned_runs([0, 1], list(acc.VARIANTS))
     assert plan == [(0, "roi_nl"), (0, "roi"), (0, "direct"), (0, "roi_nl_sym"), (0, "roi_nl_6d"),
-                    (0, "roi_nl_scaled"), (0, "roi_nl_wide"), (0, "roi_nl_7x7"), (1, "roi_nl"), (1, "roi"), (1, "direct"),
-                    (1, "roi_nl_scaled")]
+                    (0, "roi_nl_scaled"), (0, "roi_nl_wide"), (0, "roi_nl_7x7"), (1, "roi_nl"), (1, "roi"),
+                    (1, "direct"), (1, "roi_nl_scaled")]
     assert acc.planned_runs([3], ["direct"]) == [(3, "direct")]
 
 
@@ -233,6 +233,15 @@ def test_target_checks_say_met_or_missed_by_how_much():
     assert "on training images" not in wide  # roi_nl has no fit diagnostic in this table
     table["roi_nl"][acc.TRAIN_FIT] = _row(10.0, 1.0, 2, [9.0, 11.0])
     assert "on training images 7.0 deg vs 9.0 deg" in acc.target_checks(table)[6]
+    assert len(acc.target_checks(table)) == 7  # no 7x7 variant run: no line for it
+    # the 7x7 head likewise, after the wide one, with ADD-S where both have it
+    table["roi_nl"]["auc_adds"] = _row(75.0, 1.0, 2, [74.0, 76.0])
+    table["roi_nl_7x7"] = {"seeds": 1, "auc_add": _row(50.0, None, 1, [50.0]), "auc_adds": _row(73.0, None, 1, [73.0]),
+                           "median_rotation_error_deg": _row(14.0, None, 1, [14.0])}
+    small = acc.target_checks(table)[7]
+    assert small.startswith("- the 7x7 pooled pose head (not in the paper) against roi_nl on the same 1 seed(s)")
+    assert "median rotation error 14.0 deg vs 11.5 deg" in small and "ADD AUC 50.0 vs 53.0" in small
+    assert "ADD-S AUC 73.0 vs 74.0" in small and "on training images" not in small
 
 
 def test_a_variant_adds_its_model_kwargs_to_the_budgets(tmp_path):
