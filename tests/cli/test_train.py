@@ -253,7 +253,7 @@ def test_disk_full_while_saving_keeps_the_previous_checkpoint(tmp_path, tmp_path
     assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == []
 
 
-def test_resume_removes_what_a_killed_checkpoint_write_left(tmp_path, tmp_path_factory, capsys):
+def test_resume_removes_what_a_killed_checkpoint_or_log_write_left(tmp_path, tmp_path_factory, capsys):
     # SIGKILL during a save leaves .checkpoint.pt.tmp-<pid> (a whole checkpoint's size); the next
     # start in that folder removes it, and nothing else that merely looks alike.
     import shutil
@@ -262,12 +262,16 @@ def test_resume_removes_what_a_killed_checkpoint_write_left(tmp_path, tmp_path_f
     shutil.copytree(tiny.tiny_run(tmp_path_factory), run)
     stale = run / ".checkpoint.pt.tmp-4242"
     stale.write_bytes(b"half a checkpoint")
+    stale_log = run / ".metrics.csv.tmp-4243"  # RunLog's rewrite of metrics.csv, killed the same way
+    stale_log.write_text("step,tag,value\n")
     keep = run / ".checkpoint.pt.tmp-notes"
     keep.write_text("not ours")
     with tiny.one_thread():
         assert main(["train", "--output", str(run), "--resume"]) == 0
-    assert not stale.exists() and keep.exists()
-    assert f"removed {stale}, left by a checkpoint write that was interrupted" in capsys.readouterr().err
+    assert not stale.exists() and not stale_log.exists() and keep.exists()
+    err = capsys.readouterr().err
+    assert f"removed {stale}, left by a checkpoint write that was interrupted" in err
+    assert f"removed {stale_log}, left by a metrics.csv rewrite that was interrupted" in err
 
 
 @pytest.mark.slow

@@ -240,6 +240,8 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
         output.mkdir(parents=True, exist_ok=True)
         for tmp in ckpt_io.remove_stale_temporaries(output / CHECKPOINT_NAME):
             _say(dist, f"removed {tmp}, left by a checkpoint write that was interrupted")
+        for tmp in ckpt_io.remove_stale_temporaries(output / "metrics.csv"):  # RunLog's rewrite, the same way
+            _say(dist, f"removed {tmp}, left by a metrics.csv rewrite that was interrupted")
 
     data = build_datasets(cfg, dist)
     objects = data.objects
