@@ -766,12 +766,12 @@ def generate_bop_dataset(
                 f"would keep them all: ask for {held} (or more), regenerate with resume=False (tvpose synth "
                 f"--no-resume), or use another out_dir"
             )
+    todo = [n for n in range(num_images) if (n % images_per_scene) not in done.get(n // images_per_scene, set())]
     if other_format is not None:
-        missing = [n for n in range(num_images) if (n % images_per_scene) not in done.get(n // images_per_scene, set())]
-        if missing:
+        if todo:
             raise ValueError(
                 f"{root} holds a '{split}' split written by another version of the generator (format "
-                f"{other_format!r}, this one writes {cfg['format']}) and lacks {len(missing)} of the {num_images} "
+                f"{other_format!r}, this one writes {cfg['format']}) and lacks {len(todo)} of the {num_images} "
                 "images asked for, which would be drawn differently: regenerate it with resume=False (tvpose synth "
                 "--no-resume; a training run's --synthetic-* data: another --data folder), or use another out_dir"
             )
@@ -793,7 +793,6 @@ def generate_bop_dataset(
     _atomic_write_text(manifest_path, json.dumps(cfg, indent=1) + "\n")
     split_dir.mkdir(parents=True, exist_ok=True)
 
-    todo = [n for n in range(num_images) if (n % images_per_scene) not in done.get(n // images_per_scene, set())]
     skipped = num_images - len(todo)
 
     from tqdm.auto import tqdm
