@@ -175,7 +175,8 @@ def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
 
 
 def _temporary(path: Path, pid: str) -> Path:
-    # Where save_checkpoint writes before renaming over `path` (one name per writing process).
+    # Where save_checkpoint (and RunLog, for metrics.csv) writes before renaming over `path` (one
+    # name per writing process), and so what remove_stale_temporaries sweeps.
     return path.with_name(f".{path.name}.tmp-{pid}")
 
 

@@ -17,6 +17,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from torchvision_pose.engine.checkpoint import _temporary
+
 __all__ = ["RunLog", "ProgressBar", "read_metrics_csv"]
 
 _FIELDS = ("step", "tag", "value")
@@ -54,7 +56,8 @@ class RunLog:
                 warnings.warn(f"{self.csv_path}: dropped {len(torn)} malformed row(s) (lines {torn[:5]}), "
                               f"as a crash while writing leaves them", RuntimeWarning, stacklevel=2)
         # Rewritten through a temporary file: a crash meanwhile leaves the old log, not a truncated one.
-        tmp = self.csv_path.with_name(f".{self.csv_path.name}.tmp-{os.getpid()}")
+        # The checkpoint's temporary name: a start in the folder sweeps what a crash left of either.
+        tmp = _temporary(self.csv_path, str(os.getpid()))
         with open(tmp, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(_FIELDS)
