@@ -1494,7 +1494,7 @@ def write_markdown(result: dict[str, Any], path: Path) -> None:
             "",
             "One call of `posercnn` under `torch.profiler`, each layer in a labelled range; backward "
             "nodes are charged to the layer whose forward op created them (autograd sequence numbers). "
-            "Pose-branch layers in bold. " + _branch_shape_text(result["settings"].get("pose_roi_output_size", 14)),
+            "Pose-branch layers in bold. " + _branch_shape_text(pooled),
             *_profile_lines(result["profile"]),
         ]
     if result.get("pose_heads"):
@@ -1632,10 +1632,15 @@ def _denormal_lines(den: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _conv_sides(size: int) -> tuple[int, int]:
+    """The map's side after each of PoseHead's two 3x3 stride-2 convolutions (padding 1: ceil(S / 2))."""
+    conv1 = (size + 1) // 2
+    return conv1, (conv1 + 1) // 2
+
+
 def _branch_shape_text(size: int) -> str:
     """The default pose branch's layers at pooled size ``size`` (the profile's legend)."""
-    conv1 = (size + 1) // 2
-    conv2 = (conv1 + 1) // 2
+    conv1, conv2 = _conv_sides(size)
     n = size * size
     return (f"The non-local block is `NonLocalBlock2d(256, 128)` on the {size}x{size} pooled map (three 1x1 "
             f"convolutions to 128 channels, a {n}x{n} affinity and softmax per RoI, a 1x1 convolution back to 256 + "
@@ -1646,8 +1651,7 @@ def _branch_shape_text(size: int) -> str:
 def _per_roi_work_text(size: int, detections: int) -> str:
     """Multiply-adds per RoI of the default branch at pooled size ``size`` (closed form of its
     layers), and for ``detections`` RoIs."""
-    conv1 = (size + 1) // 2
-    conv2 = (conv1 + 1) // 2
+    conv1, conv2 = _conv_sides(size)
     n = size * size
     non_local = (3 * 256 * 128 * n + 2 * n * n * 128 + 128 * 256 * n) / 1e6
     convs = 9 * 256 * 256 * (conv1 * conv1 + conv2 * conv2) / 1e6
