@@ -23,7 +23,8 @@ Variants, trained with the same data, seed and budget, evaluated with ``PoseEval
 7. ``roi_nl_wide``, not in the paper: the full model with the library's default pose head
    (256-channel convolutions, 1024 features) instead of a budget's narrower one, a capacity probe;
 8. ``roi_nl_7x7``, not in the paper: the full model on 7x7 pooled RoIs (``pose_roi_output_size=7``)
-   instead of 14x14, the cheaper head whose cost ``speed.py --pose-roi-output-size 7`` measures.
+   instead of 14x14, the cheaper head whose cost ``speed.py --pose-roi-output-size 7`` measures;
+   run with every seed like 2-4, so that its accuracy cost can be told from the seed spread.
 
 The schedule of a budget (``BUDGETS``) is staged as the demo's: detector and pose head jointly,
 then the pose head alone on many jittered ground-truth RoIs (``docs/training.md``). Each run lives
@@ -36,6 +37,10 @@ the test split has), to tell under- from overfitting; a finished run without it 
 A ``continues_runs`` budget trains each variant's finished run of another budget further (from its
 last checkpoint, on its data): ``cpu-long-det3x-finetune`` with the whole model trainable, so the
 pose loss reaches the backbone, and ``cpu-long-det3x-more``, its control, on the frozen features.
+``--runs-from`` takes the finished runs of an earlier results file (its ``runs``) into the work
+folder, so that a report can add seeds or variants to a committed one without training its runs
+again (on another machine, or after the work folder is gone): each imported run is checked against
+the budget's settings as a resumed one is.
 
 Usage::
 
@@ -43,6 +48,8 @@ Usage::
     python benchmarks/accuracy.py --suite full --budget gpu --device cuda
     python benchmarks/accuracy.py --budget smoke --variants direct roi_nl --seeds 0   # a minute
     nohup python benchmarks/accuracy.py --stop-after-minutes 600 > accuracy.log 2>&1 &
+    python benchmarks/accuracy.py --budget cpu-long --seeds 0 1 --variants roi_nl \
+        --runs-from benchmarks/results/accuracy_cpu_long.json   # trains only the runs it lacks
 
 Writes ``OUTPUT/accuracy.json``, ``accuracy.md`` and ``accuracy_curves.png`` (default
 ``benchmarks/results``) for the tabletop suite's default budget; ``accuracy_<budget>.*`` for its
@@ -101,7 +108,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
 }
 #: Variants run with every seed (the comparison the targets ask a spread for); the others run
 #: with the first seed only.
-SEEDED_VARIANTS = ("direct", "roi", "roi_nl", "roi_nl_scaled")
+SEEDED_VARIANTS = ("direct", "roi", "roi_nl", "roi_nl_scaled", "roi_nl_7x7")
 #: Run order within a seed: the comparison first.
 ORDER = ("roi_nl", "roi", "direct", "roi_nl_sym", "roi_nl_6d", "roi_nl_scaled", "roi_nl_wide", "roi_nl_7x7")
 #: The paper's full model (its detector stage is the shared one of a ``shared_detector`` budget).
@@ -598,6 +605,48 @@ def _trained(last_stage: Any, device: str) -> tuple[torch.nn.Module, Any, Any, t
     return model, objects, data, dev
 
 
+def import_runs(paths: list[Path], suite: str, budget: str, plan: list[tuple[int, str]], work: Path) -> list[str]:
+    """Write the finished runs of earlier results files into ``work`` as if trained there.
+
+    Only runs of the plan are taken, and a run the work folder already has is kept (it is the one
+    trained here). A file of another suite or budget, a run in two files, a run that records no
+    settings, or one without the diagnostics that a resumed run would add from its checkpoints
+    (which an imported run lacks) is refused, before anything is written. Returns what was done,
+    a line per run."""
+    planned, lines, taken = set(plan), [], []
+    for path in paths:  # everything is checked before anything is written
+        doc = json.loads(Path(path).read_text())
+        for field, want in (("suite", suite), ("budget", budget)):
+            if doc.get(field) != want:
+                raise ValueError(f"--runs-from {path}: its {field} is {doc.get(field)!r}, expected {want!r} "
+                                 f"(this invocation's --{field})")
+        for run in doc.get("runs", []):
+            key, name = (run["seed"], run["variant"]), f"seed {run['seed']} {run['variant']}"
+            if key not in planned:
+                lines.append(f"{name}: not in this plan, not taken")
+                continue
+            if "settings" not in run:
+                raise ValueError(f"--runs-from {path}: {name} records no settings, so it cannot be checked against "
+                                 f"budget {budget!r}'s: train it here")
+            missing = [k for k in (TRAIN_FIT, GT_SYM, DET_SYM) if k not in run["metrics"]]
+            if missing:
+                raise ValueError(f"--runs-from {path}: {name} lacks {', '.join(missing)}, which a resumed run gets "
+                                 "from its checkpoints; an imported run has none: train it here")
+            twice = [p for p, k, _, _ in taken if k == key]
+            if twice:
+                raise ValueError(f"--runs-from: {name} is in {twice[0]} and in {path}; give one of them")
+            taken.append((path, key, name, run))
+    for path, key, name, run in taken:
+        dest = _run_dir(work, suite, budget, *key) / "result.json"
+        if dest.exists():
+            lines.append(f"{name}: the work folder has it already, kept")
+            continue
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        _write_json(dest, run)
+        lines.append(f"{name}: taken from {path}")
+    return lines
+
+
 def _write_json(path: Path, doc: dict[str, Any]) -> None:
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(doc, indent=1) + "\n")
@@ -964,6 +1013,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default="auto")
     parser.add_argument("--stop-after-minutes", type=float, default=None,
                         help="start no new run after this long (a started run finishes, or resumes next time)")
+    parser.add_argument("--runs-from", nargs="+", type=Path, default=[], metavar="JSON",
+                        help="earlier results files of this suite and budget: their finished runs of the plan are "
+                             "reported as if trained here (a run the work folder has is kept)")
     args = parser.parse_args(argv)
     from torchvision_pose.engine.trainer import flush_subnormals_to_zero
 
@@ -972,6 +1024,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--suite ycbv needs the YCB-Video models at {YCBV_MODELS}")
     started = time.perf_counter()
     plan = planned_runs(args.seeds, args.variants)
+    try:
+        for line in import_runs(args.runs_from, args.suite, args.budget, plan, args.work):
+            print(f"accuracy: --runs-from: {line}", flush=True)
+    except (OSError, ValueError, KeyError) as exc:
+        parser.error(str(exc))
 
     def finished() -> list[dict[str, Any]]:
         paths = [_run_dir(args.work, args.suite, args.budget, s, v) / "result.json" for s, v in plan]

@@ -145,6 +145,59 @@ def test_a_run_of_other_settings_is_refused_not_mixed_in(smoke):
         result.write_text(saved)
 
 
+@pytest.mark.slow
+def test_runs_from_an_earlier_report_are_reported_without_training_them(smoke, tmp_path):
+    _, doc, _ = smoke
+    report = tmp_path / "earlier.json"  # the first report (the module's other tests rewrite its file)
+    report.write_text(json.dumps(doc))
+    proc = _run(tmp_path, "--runs-from", str(report))  # an empty work folder: only the report has the runs
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "tabletop/smoke seed 0" not in proc.stdout  # nothing trained
+    assert not (tmp_path / "work" / "tabletop" / "smoke" / "data_seed0").exists()  # nor any data drawn
+    assert f"seed 0 roi_nl: taken from {report}" in proc.stdout
+    again = json.loads((tmp_path / "out" / "accuracy_smoke.json").read_text())
+    assert again["complete"] and again["runs"] == doc["runs"] and again["table"] == doc["table"]
+    # The work folder's own run is kept; a run outside the plan is not taken.
+    proc = _run(tmp_path, "--runs-from", str(report), "--variants", "roi_nl")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "seed 0 roi_nl: the work folder has it already, kept" in proc.stdout
+    assert "seed 0 direct: not in this plan, not taken" in proc.stdout
+
+
+@pytest.mark.slow
+def test_runs_from_a_file_of_other_settings_is_refused(smoke, tmp_path):
+    tmp, doc, _ = smoke
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({**doc, "budget": "cpu"}))
+    proc = _run(tmp_path, "--runs-from", str(other))
+    assert proc.returncode == 2 and f"--runs-from {other}: its budget is 'cpu', expected 'smoke'" in proc.stderr
+    # A run whose recorded settings are not the budget's now is refused as a resumed one is.
+    edited = json.loads(json.dumps(doc))
+    edited["runs"][0]["settings"]["data"]["train_images"] += 1
+    other.write_text(json.dumps(edited))
+    proc = _run(tmp_path, "--runs-from", str(other))
+    assert proc.returncode != 0
+    assert "this run was trained with other settings than budget 'smoke' gives now (data train_images" in proc.stderr
+    # A run from before the diagnostics cannot get them without its checkpoints, nor one without
+    # settings be checked; nothing of such a file is written.
+    old = json.loads(json.dumps(doc))
+    old["runs"][1]["metrics"].pop("train_gt_median_rotation_error_deg")
+    other.write_text(json.dumps(old))
+    proc = _run(tmp_path / "fresh", "--runs-from", str(other))
+    assert proc.returncode == 2
+    assert "seed 0 direct lacks train_gt_median_rotation_error_deg" in proc.stderr
+    assert not (tmp_path / "fresh" / "work" / "tabletop" / "smoke" / "seed0" / "roi_nl").exists()
+    old["runs"][1]["metrics"] = doc["runs"][1]["metrics"]
+    old["runs"][1].pop("settings")
+    other.write_text(json.dumps(old))
+    proc = _run(tmp_path / "fresh", "--runs-from", str(other))
+    assert proc.returncode == 2 and "seed 0 direct records no settings" in proc.stderr
+    # The same run in two files: which to report is not guessed.
+    other.write_text(json.dumps(doc))
+    proc = _run(tmp_path / "fresh", "--runs-from", str(other), str(other))
+    assert proc.returncode == 2 and f"seed 0 roi_nl is in {other} and in {other}; give one of them" in proc.stderr
+
+
 def test_results_files_of_each_suite_and_budget_have_their_own_name():
     stem = _load_module()._stem
     assert stem("tabletop", "cpu") == "accuracy" and stem("tabletop", "smoke-long") == "accuracy_smoke"
@@ -159,7 +212,7 @@ def test_plan_runs_the_comparison_with_every_seed_and_extras_once():
     plan = acc.planned_runs([0, 1], list(acc.VARIANTS))
     assert plan == [(0, "roi_nl"), (0, "roi"), (0, "direct"), (0, "roi_nl_sym"), (0, "roi_nl_6d"),
                     (0, "roi_nl_scaled"), (0, "roi_nl_wide"), (0, "roi_nl_7x7"), (1, "roi_nl"), (1, "roi"),
-                    (1, "direct"), (1, "roi_nl_scaled")]
+                    (1, "direct"), (1, "roi_nl_scaled"), (1, "roi_nl_7x7")]
     assert acc.planned_runs([3], ["direct"]) == [(3, "direct")]
 
 
