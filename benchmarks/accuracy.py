@@ -33,7 +33,8 @@ finished run keeps its ``result.json``, so the script can be stopped and started
 background, across sessions) and only continues. After every run the results files are rewritten
 from all finished runs, marked partial until the plan is complete. Besides the test metrics each
 learned run reports its median rotation error on ground-truth boxes of training images (as many as
-the test split has), to tell under- from overfitting; a finished run without it gets it on resume.
+the test split has), to tell under- from overfitting, and its errors on the test split's
+ground-truth boxes by thirds of box size; a finished run without these gets them on resume.
 A ``continues_runs`` budget trains each variant's finished run of another budget further (from its
 last checkpoint, on its data): ``cpu-long-det3x-finetune`` with the whole model trainable, so the
 pose loss reaches the backbone, and ``cpu-long-det3x-more``, its control, on the frozen features.
@@ -254,6 +255,9 @@ TRAIN_FIT = "train_gt_median_rotation_error_deg"
 GT_SYM, GT_PER_OBJECT = "gt_median_rotation_error_sym_deg", "gt_per_object"
 #: The symmetry-aware median on detections (``PoseEvaluator``), added to older results on resume.
 DET_SYM = "median_rotation_error_sym_deg"
+#: The GT-box errors by box size (``pose_errors_on_gt_boxes``'s thirds), added on resume to a run
+#: whose checkpoints are there; an imported run (``--runs-from``) from before it goes without.
+GT_BY_SIZE = "gt_by_box_size"
 
 
 # ----------------------------------------------------------------------------------------- plan
@@ -493,22 +497,25 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
                              f"now ({', '.join(changed)} differ); delete {run_dir} to train it again, or restore them")
         missing_fit, missing_gt = TRAIN_FIT not in result["metrics"], GT_SYM not in result["metrics"]
         missing_det = DET_SYM not in result["metrics"]
-        if missing_fit or missing_gt or missing_det:  # a run from before these diagnostics: add them
+        checkpoint = Path(configs[-1].output, "checkpoint.pt").exists()  # an imported run has none
+        missing_size = GT_BY_SIZE not in result["metrics"] and checkpoint
+        if missing_fit or missing_gt or missing_size or missing_det:  # a run from before these diagnostics
             model, objects, data, dev = _trained(configs[-1], device)
             if missing_fit:
                 result["metrics"][TRAIN_FIT] = _train_fit(model, data, dev)
-            if missing_gt or missing_det:  # the learned model's and its box-only floors' numbers
+            if missing_gt or missing_size or missing_det:  # the learned model's and its box-only floors' numbers
                 codes = result["constant_codes"]
                 rot = torch.tensor(codes["rot"], dtype=torch.float64)
                 trans = torch.tensor(codes["trans"], dtype=torch.float64)
                 for part, m in (("metrics", model), *_floor_models(model, rot, trans)):
-                    if missing_gt:
-                        result[part].update(_gt_errors(m, data, dev))
+                    if missing_gt or missing_size:  # one pass over the GT boxes gives both
+                        errors = _gt_errors(m, data, dev)
+                        result[part].update(errors if missing_gt else {GT_BY_SIZE: errors[GT_BY_SIZE]})
                     if missing_det:  # the same detections again: only the new metric is taken
                         result[part][DET_SYM] = _evaluate(m, data.val, objects, dev)[DET_SYM]
             # The numbers added now come from this code, the rest from the run's: say which.
-            added = [k for k, missing in ((TRAIN_FIT, missing_fit), (GT_SYM, missing_gt), (DET_SYM, missing_det))
-                     if missing]
+            added = [k for k, missing in ((TRAIN_FIT, missing_fit), (GT_SYM, missing_gt), (GT_BY_SIZE, missing_size),
+                                          (DET_SYM, missing_det)) if missing]
             result.setdefault("filled_in", []).append({"metrics": added, "code": code})
             _write_json(result_path, result)
         return result
@@ -655,12 +662,12 @@ def _write_json(path: Path, doc: dict[str, Any]) -> None:
 
 def _gt_errors(model: torch.nn.Module, data: Any, device: torch.device) -> dict[str, Any]:
     """Median rotation errors (degrees) on the test split's ground-truth boxes: all instances, plain
-    and symmetry-aware, and per object (``pose_errors_on_gt_boxes``)."""
+    and symmetry-aware, per object and by box size (``pose_errors_on_gt_boxes``)."""
     from torchvision_pose.engine.baselines import pose_errors_on_gt_boxes
 
     gt = pose_errors_on_gt_boxes(model, data.val, device)
     return {"gt_median_rotation_error_deg": gt["median_rotation_error_deg"], GT_SYM: gt["median_rotation_error_sym_deg"],
-            GT_PER_OBJECT: gt["per_class"]}
+            GT_PER_OBJECT: gt["per_class"], GT_BY_SIZE: gt["by_box_size"]}
 
 
 def _train_fit(model: torch.nn.Module, data: Any, device: torch.device) -> float:
@@ -725,6 +732,23 @@ def per_object(results: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, A
         out[name] = {o: {"rot": _stats([s[o]["median_rotation_error_deg"] if o in s else None for s in seeds]),
                          "sym": _stats([s[o]["median_rotation_error_sym_deg"] if o in s else None for s in seeds]),
                          "symmetric": any(s[o]["symmetric"] for s in seeds if o in s)} for o in objects}
+    return out
+
+
+def by_box_size(results: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """Per learned variant: the GT-box median rotation errors on the test split by thirds of box size
+    (smallest first), over the runs that have them (``runs``; a run imported from before the
+    breakdown has none), with the thirds' size range over those runs."""
+    out: dict[str, list[dict[str, Any]]] = {}
+    for name, metrics in _table_rows(results).items():
+        runs = [m[GT_BY_SIZE] for m in metrics if GT_BY_SIZE in m] if name in VARIANTS else []
+        if not runs:
+            continue
+        out[name] = [{"rot": _stats([r[i]["median_rotation_error_deg"] for r in runs if len(r) > i]),
+                      "sym": _stats([r[i]["median_rotation_error_sym_deg"] for r in runs if len(r) > i]),
+                      "min_box_px": min(r[i]["min_box_px"] for r in runs if len(r) > i),
+                      "max_box_px": max(r[i]["max_box_px"] for r in runs if len(r) > i), "runs": len(runs)}
+                     for i in range(max(len(r) for r in runs))]
     return out
 
 
@@ -828,7 +852,7 @@ def write_report(out: Path, results: list[dict[str, Any]], plan: list[tuple[int,
         "budget": args.budget, "budget_settings": BUDGETS[args.budget], "variants": VARIANTS,
         "seeds": args.seeds, "planned_runs": [list(p) for p in plan], "finished_runs": sorted(list(d) for d in done),
         "complete": all(p in done for p in plan), "table": table, "targets": target_checks(table),
-        "per_object": per_object(results), "runs": results,
+        "per_object": per_object(results), "by_box_size": by_box_size(results), "runs": results,
         "elapsed_seconds_this_invocation": time.perf_counter() - started,
     }
     out.mkdir(parents=True, exist_ok=True)
@@ -890,6 +914,7 @@ def _markdown(doc: dict[str, Any]) -> str:
     for name, row in doc["table"].items():
         lines.append(f"| {name} | {row['seeds']} | " + " | ".join(_fmt(row[k], d) for k, _, d in METRICS) + " |")
     lines += _per_object_lines(doc.get("per_object", {}))
+    lines += _by_size_lines(doc.get("by_box_size", {}))
     lines += ["", "## Targets", "", *doc["targets"], "",
               "## Schedule", "",
               f"{budget['train_images']} training and {budget['test_images']} test images of "
@@ -948,6 +973,26 @@ def _per_object_lines(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
             else:
                 cells.append(f"{v['rot']['mean']:.1f}" + (f" / {v['sym']['mean']:.1f}" if o in symmetric else ""))
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _by_size_lines(table: dict[str, list[dict[str, Any]]]) -> list[str]:
+    """The GT-box rotation errors by box size (empty without them)."""
+    if not table:
+        return []
+    parts = max(len(row) for row in table.values())
+    names = ["smallest third", "middle third", "largest third"]
+    if parts != 3:
+        names = [f"part {i + 1}" for i in range(parts)]
+    lines = ["", "Median rotation error (deg) on the test split's ground-truth boxes by box size (the square root of "
+             "the box's area in pixels; the instances in thirds, smallest first), mean over the runs that have it, "
+             "plain / symmetry-aware, and the third's size range over those runs.", "",
+             "| variant | runs | " + " | ".join(names) + " |",
+             "| --- | ---: | " + " | ".join("---:" for _ in names) + " |"]
+    for name, row in table.items():
+        cells = [f"{p['rot']['mean']:.1f} / {p['sym']['mean']:.1f} ({p['min_box_px']:.0f}-{p['max_box_px']:.0f} px)"
+                 for p in row] + ["-"] * (parts - len(row))
+        lines.append(f"| {name} | {row[0]['runs']} | " + " | ".join(cells) + " |")
     return lines
 
 

@@ -59,6 +59,12 @@ def test_smoke_run_writes_every_number(smoke):
             plain, sym = m.get("median_rotation_error_deg"), m["median_rotation_error_sym_deg"]
             assert (sym is None) == (plain is None) and (sym is None or sym <= plain + 1e-9), (part, plain, sym)
             assert m["gt_per_object"] and all(v["num_instances"] > 0 for v in m["gt_per_object"].values())
+            thirds = m["gt_by_box_size"]  # every GT box once, in thirds of size, smallest first
+            assert len(thirds) == 3 and [t["min_box_px"] <= t["max_box_px"] for t in thirds] == [True] * 3
+            edges = [t[k] for t in thirds for k in ("min_box_px", "max_box_px")]
+            assert edges == sorted(edges)
+            assert sum(t["num_instances"] for t in thirds) == sum(
+                v["num_instances"] for v in m["gt_per_object"].values())
         assert [s["name"] for s in run["stages"]] == ["detector", "pose"]
         assert run["metrics"]["train_minutes"] > 0
         fit = run["metrics"]["train_gt_median_rotation_error_deg"]
@@ -71,6 +77,9 @@ def test_smoke_run_writes_every_number(smoke):
     md = (tmp / "out" / "accuracy_smoke.md").read_text()
     assert md.startswith("# Accuracy: the ablation on a synthetic suite") and "| roi_nl | 1 |" in md
     assert "Median rotation error (deg) per object" in md and set(doc["per_object"]) == set(doc["table"])
+    assert "by box size" in md and set(doc["by_box_size"]) == {"direct", "roi_nl"}  # the learned variants
+    assert doc["by_box_size"]["roi_nl"][0]["rot"]["mean"] == pytest.approx(
+        full["metrics"]["gt_by_box_size"][0]["median_rotation_error_deg"])
     assert (tmp / "out" / "accuracy_smoke_curves.png").stat().st_size > 1000
     assert "seed 0 roi_nl" in proc.stdout and "seed 0 direct" in proc.stdout
 
@@ -107,6 +116,20 @@ def test_second_invocation_resumes(smoke):
         assert back[part]["gt_per_object"].keys() == full[part]["gt_per_object"].keys()
         for name, errors in full[part]["gt_per_object"].items():
             assert back[part]["gt_per_object"][name] == pytest.approx(errors), (part, name)
+    # A run from before the box-size breakdown gets it, and only it, from its checkpoint.
+    for part in ("metrics", "box_only", "box_only_zero"):
+        old[part] = {k: v for k, v in full[part].items() if k != "gt_by_box_size"}
+    result.write_text(json.dumps(old))
+    proc = _run(tmp)
+    assert proc.returncode == 0 and "seed 0 direct" not in proc.stdout, proc.stderr[-3000:]
+    back = json.loads(result.read_text())
+    assert back["filled_in"][-1]["metrics"] == ["gt_by_box_size"]
+    for part in ("metrics", "box_only", "box_only_zero"):
+        assert back[part].keys() == full[part].keys()
+        assert [t["num_instances"] for t in back[part]["gt_by_box_size"]] == [
+            t["num_instances"] for t in full[part]["gt_by_box_size"]]
+        for b, f in zip(back[part]["gt_by_box_size"], full[part]["gt_by_box_size"]):
+            assert b == pytest.approx(f), part
 
 
 @pytest.mark.slow
@@ -162,6 +185,16 @@ def test_runs_from_an_earlier_report_are_reported_without_training_them(smoke, t
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "seed 0 roi_nl: the work folder has it already, kept" in proc.stdout
     assert "seed 0 direct: not in this plan, not taken" in proc.stdout
+    # An imported run from before the box-size breakdown has no checkpoint to get it from: reported without.
+    older = json.loads(json.dumps(doc))
+    direct = next(r for r in older["runs"] if r["variant"] == "direct")
+    direct["metrics"].pop("gt_by_box_size")
+    report.write_text(json.dumps(older))
+    proc = _run(tmp_path / "older", "--runs-from", str(report))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "tabletop/smoke seed 0" not in proc.stdout
+    by_size = json.loads((tmp_path / "older" / "out" / "accuracy_smoke.json").read_text())["by_box_size"]
+    assert set(by_size) == {"roi_nl"} and by_size["roi_nl"][0]["runs"] == 1
 
 
 @pytest.mark.slow

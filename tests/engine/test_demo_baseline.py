@@ -195,3 +195,37 @@ def test_pose_errors_on_gt_boxes_symmetry_aware_and_per_class_against_scipy():
     # without symmetries the two errors agree
     assert box["median_rotation_error_sym_deg"] == pytest.approx(box["median_rotation_error_deg"], abs=1e-9)
     assert box["median_rotation_error_deg"] == pytest.approx(np.median(raw[3:]), abs=tol)
+
+
+def test_pose_errors_on_gt_boxes_by_box_size_thirds_against_numpy():
+    from scipy.spatial.transform import Rotation
+
+    from torchvision_pose.objects import ObjectSet
+
+    g = torch.Generator().manual_seed(5)
+    objects = ObjectSet.from_points([torch.rand(50, 3, generator=g) * 0.1], names=["box"], num_points=16)
+    gt, pred = Rotation.random(7, random_state=2), Rotation.random(7, random_state=3)
+    # box sides w x h, in an order that is not their size order; sqrt(w * h) is the size
+    wh = np.array([[40.0, 10.0], [90.0, 90.0], [12.0, 12.0], [30.0, 30.0], [64.0, 16.0], [50.0, 72.0], [8.0, 2.0]])
+    boxes = np.c_[np.full((7, 2), 5.0), 5.0 + wh]
+    t_gt = torch.rand(7, 3, generator=g, dtype=torch.float64)
+    K = torch.tensor([[500.0, 0.0, 160.0], [0.0, 500.0, 120.0], [0.0, 0.0, 1.0]])
+    targets = [{"boxes": torch.from_numpy(boxes[a:b]).float(), "labels": torch.ones(b - a, dtype=torch.int64),
+                "rotations": torch.from_numpy(gt[a:b].as_matrix()).float(), "translations": t_gt[a:b].float(),
+                "intrinsics": K} for a, b in ((0, 4), (4, 7))]
+    predictions = [torch.from_numpy(pred[a:b].as_matrix()) for a, b in ((0, 4), (4, 7))]
+    parts = pose_errors_on_gt_boxes(_FixedPoses(objects, predictions), _Items(targets),
+                                    torch.device("cpu"))["by_box_size"]
+
+    size = np.sqrt(wh.prod(axis=1))
+    raw = np.rad2deg((pred.inv() * gt).magnitude())
+    dist = np.linalg.norm(t_gt.numpy(), axis=1)  # the stand-in predicts zero translations
+    thirds = np.array_split(np.argsort(size, kind="stable"), 3)
+    assert [p["num_instances"] for p in parts] == [3, 2, 2]
+    for part, idx in zip(parts, thirds):
+        assert part["min_box_px"] == pytest.approx(size[idx].min())
+        assert part["max_box_px"] == pytest.approx(size[idx].max())
+        assert part["median_rotation_error_deg"] == pytest.approx(np.median(raw[idx]), abs=1e-3)
+        assert part["median_rotation_error_sym_deg"] == pytest.approx(part["median_rotation_error_deg"], abs=1e-9)
+        assert part["median_translation_error_m"] == pytest.approx(np.median(dist[idx]), abs=1e-6)
+    assert parts[0]["max_box_px"] < parts[1]["min_box_px"] and parts[1]["max_box_px"] < parts[2]["min_box_px"]

@@ -132,13 +132,17 @@ def pose_errors_on_gt_boxes(model: torch.nn.Module, dataset: Any, device: torch.
     (:func:`~torchvision_pose.metrics.rotation_error` with ``symmetries``, as
     :class:`~torchvision_pose.metrics.PoseEvaluator`'s ``rotation_sym_deg``). ``per_class`` has,
     per object name, both medians, the instance count and whether the object has symmetries.
-    Medians are taken as the evaluator's (of an even count, the mean of the two middle values).
+    ``by_box_size`` splits the instances into thirds by box size (the square root of the box's area
+    in the dataset's pixels; ties split by dataset order), smallest first: per third its size range
+    (``min_box_px``, ``max_box_px``), the three medians and the instance count, so that errors that
+    grow as the RoIs shrink show (fewer than three instances give fewer parts). Medians are taken as
+    the evaluator's (of an even count, the mean of the two middle values).
     """
     from torchvision_pose.metrics import rotation_error
 
     model.eval()
     objects = model.objects
-    R_pred, R_gt, trans, labels = [], [], [], []
+    R_pred, R_gt, trans, labels, sizes = [], [], [], [], []
     for i in range(len(dataset)):
         image, target = dataset[i]
         if target["boxes"].shape[0] == 0:
@@ -149,7 +153,10 @@ def pose_errors_on_gt_boxes(model: torch.nn.Module, dataset: Any, device: torch.
         R_gt.append(target["rotations"].double())
         trans.append((out["translations"].cpu().double() - target["translations"].double()).norm(dim=-1))
         labels.append(target["labels"].cpu())
+        wh = (target["boxes"][:, 2:] - target["boxes"][:, :2]).cpu().double().clamp(min=0)
+        sizes.append(wh.prod(dim=-1).sqrt())
     Rp, Rg, t, lab = torch.cat(R_pred), torch.cat(R_gt), torch.cat(trans), torch.cat(labels)
+    size = torch.cat(sizes)
     r = rotation_error(Rp, Rg)
     r_sym = r.clone()
     per_class = {}
@@ -161,7 +168,14 @@ def pose_errors_on_gt_boxes(model: torch.nn.Module, dataset: Any, device: torch.
         per_class[objects.names[k - 1]] = {"median_rotation_error_deg": _median(r[sel]),
                                            "median_rotation_error_sym_deg": _median(r_sym[sel]),
                                            "num_instances": int(sel.sum()), "symmetric": num_sym > 1}
+    by_size = []
+    for part in torch.tensor_split(torch.sort(size, stable=True).indices, 3):
+        if part.numel():
+            by_size.append({"min_box_px": float(size[part].min()), "max_box_px": float(size[part].max()),
+                            "median_rotation_error_deg": _median(r[part]),
+                            "median_rotation_error_sym_deg": _median(r_sym[part]),
+                            "median_translation_error_m": _median(t[part]), "num_instances": int(part.numel())})
     return {"median_rotation_error_deg": _median(r), "median_rotation_error_sym_deg": _median(r_sym),
             "median_translation_error_m": _median(t),
             "rotation_error_below_30deg": float((r < 30).double().mean() * 100), "num_instances": int(r.numel()),
-            "per_class": per_class}
+            "per_class": per_class, "by_box_size": by_size}
