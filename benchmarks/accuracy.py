@@ -258,6 +258,8 @@ DET_SYM = "median_rotation_error_sym_deg"
 #: The GT-box errors by box size (``pose_errors_on_gt_boxes``'s thirds), added on resume to a run
 #: whose checkpoints are there; an imported run (``--runs-from``) from before it goes without.
 GT_BY_SIZE = "gt_by_box_size"
+#: Marks a run taken from an earlier results file (``--runs-from``): the file's path.
+IMPORTED = "imported_from"
 
 
 # ----------------------------------------------------------------------------------------- plan
@@ -300,7 +302,10 @@ def _ycbv_dataset(root: Path, budget: dict[str, Any], seed: int) -> None:
                              seed=seed + i, progress=False, unit="m")
 
 
-def _stage_configs(suite: str, budget_name: str, seed: int, variant: str, work: Path, device: str) -> list[Any]:
+def _stage_configs(suite: str, budget_name: str, seed: int, variant: str, work: Path, device: str,
+                   check_files: bool = True) -> list[Any]:
+    """The run's stages as ``TrainConfig``; ``check_files=False`` builds them without requiring (or
+    preparing) the data and the prior runs they start from, for comparing a finished run's settings."""
     from torchvision_pose.engine.config import TrainConfig
 
     budget = BUDGETS[budget_name]
@@ -316,10 +321,10 @@ def _stage_configs(suite: str, budget_name: str, seed: int, variant: str, work: 
     runs_of, init = budget.get("continues_runs"), None
     if runs_of is not None:
         _require_same(budget_name, runs_of, CONTINUED_RUN_KEYS, f"continues the runs of {runs_of!r}")
-        prior = _stage_configs(suite, runs_of, seed, variant, work, device)[-1]
+        prior = _stage_configs(suite, runs_of, seed, variant, work, device, check_files)[-1]
         data, init = Path(prior.data), Path(prior.output) / "checkpoint.pt"
         prior_run = _run_dir(work, suite, runs_of, seed, variant)
-        if not (prior_run / "result.json").exists():
+        if check_files and not (prior_run / "result.json").exists():
             raise FileNotFoundError(f"budget {budget_name!r} continues the runs of budget {runs_of!r}, whose run of "
                                     f"seed {seed}, variant {variant!r} has not finished (no result.json in "
                                     f"{prior_run}): run `python benchmarks/accuracy.py --budget {runs_of} --seeds "
@@ -327,7 +332,7 @@ def _stage_configs(suite: str, budget_name: str, seed: int, variant: str, work: 
     common: dict[str, Any] = {"split": "train", "val_split": None, "seed": seed, "device": device, "progress": False,
                               "workers": 0, **budget["base"]}
     if SUITES[suite]["objects"] == "ycbv":
-        if not (data / "models" / "models_info.json").exists():
+        if check_files and not (data / "models" / "models_info.json").exists():
             _ycbv_dataset(data, budget, seed)
         common.update(dataset="bop", data=str(data))
     else:
@@ -349,7 +354,7 @@ def _stage_configs(suite: str, budget_name: str, seed: int, variant: str, work: 
             values = {**common, **VARIANTS[FULL_MODEL], **options,
                       "output": str(_shared_detector_dir(work, suite, source, seed))}
             if continues is not None:
-                values["init"] = str(_prior_detector(work, suite, budget_name, seed))
+                values["init"] = str(_prior_detector(work, suite, budget_name, seed, check_files))
         cfg = TrainConfig.from_dict(values)
         configs.append(cfg)
         init = Path(cfg.output) / (DETECTOR_WEIGHTS if i == 0 and budget.get("shared_detector") else "checkpoint.pt")
@@ -366,11 +371,12 @@ def _shared_detector_dir(work: Path, suite: str, budget: str, seed: int) -> Path
     return work / suite / budget / f"seed{seed}" / "shared_detector"
 
 
-def _prior_detector(work: Path, suite: str, budget: str, seed: int) -> Path:
-    """The detector weights a ``detector_continues`` budget starts from (the other budget's, trained first)."""
+def _prior_detector(work: Path, suite: str, budget: str, seed: int, check_files: bool = True) -> Path:
+    """The detector weights a ``detector_continues`` budget starts from (the other budget's, trained
+    first; ``check_files=False``: the path, whether or not they are there)."""
     continues = BUDGETS[budget]["detector_continues"]
     path = _shared_detector_dir(work, suite, continues, seed) / DETECTOR_WEIGHTS
-    if not path.exists():
+    if check_files and not path.exists():
         raise FileNotFoundError(f"budget {budget!r} continues the detector of budget {continues!r}, which has not been "
                                 f"trained for suite {suite!r}, seed {seed} (no {path}): run --budget {continues} "
                                 f"--seeds {seed} first")
@@ -486,21 +492,23 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
 
     run_dir = _run_dir(work, suite, budget, seed, variant)
     result_path = run_dir / "result.json"
-    configs = _stage_configs(suite, budget, seed, variant, work, device)
-    settings = _run_settings(suite, budget, configs)
     if result_path.exists():
         result = json.loads(result_path.read_text())
-        changed = _settings_differences(result["settings"], settings) if "settings" in result else []
+        configs = _stage_configs(suite, budget, seed, variant, work, device, check_files=False)
+        changed = _settings_differences(result["settings"], _run_settings(suite, budget, configs)) \
+            if "settings" in result else []
         if changed:
             # The budget or a recipe changed since this run was trained: its numbers are not this budget's.
             raise ValueError(f"{result_path}: this run was trained with other settings than budget {budget!r} gives "
                              f"now ({', '.join(changed)} differ); delete {run_dir} to train it again, or restore them")
+        if IMPORTED in result:  # no checkpoints to add a diagnostic from (import_runs refused those without)
+            return result
         missing_fit, missing_gt = TRAIN_FIT not in result["metrics"], GT_SYM not in result["metrics"]
-        missing_det = DET_SYM not in result["metrics"]
-        checkpoint = Path(configs[-1].output, "checkpoint.pt").exists()  # an imported run has none
-        missing_size = GT_BY_SIZE not in result["metrics"] and checkpoint
+        missing_det, missing_size = DET_SYM not in result["metrics"], GT_BY_SIZE not in result["metrics"]
         if missing_fit or missing_gt or missing_size or missing_det:  # a run from before these diagnostics
+            configs = _stage_configs(suite, budget, seed, variant, work, device)
             model, objects, data, dev = _trained(configs[-1], device)
+            added = [TRAIN_FIT] if missing_fit else []
             if missing_fit:
                 result["metrics"][TRAIN_FIT] = _train_fit(model, data, dev)
             if missing_gt or missing_size or missing_det:  # the learned model's and its box-only floors' numbers
@@ -508,17 +516,19 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
                 rot = torch.tensor(codes["rot"], dtype=torch.float64)
                 trans = torch.tensor(codes["trans"], dtype=torch.float64)
                 for part, m in (("metrics", model), *_floor_models(model, rot, trans)):
-                    if missing_gt or missing_size:  # one pass over the GT boxes gives both
-                        errors = _gt_errors(m, data, dev)
-                        result[part].update(errors if missing_gt else {GT_BY_SIZE: errors[GT_BY_SIZE]})
+                    if missing_gt or missing_size:  # one pass over the GT boxes: only the missing ones are taken
+                        new = {k: v for k, v in _gt_errors(m, data, dev).items() if k not in result[part]}
+                        result[part].update(new)
+                        added += [k for k in new if part == "metrics"]
                     if missing_det:  # the same detections again: only the new metric is taken
                         result[part][DET_SYM] = _evaluate(m, data.val, objects, dev)[DET_SYM]
+            added += [DET_SYM] if missing_det else []
             # The numbers added now come from this code, the rest from the run's: say which.
-            added = [k for k, missing in ((TRAIN_FIT, missing_fit), (GT_SYM, missing_gt), (GT_BY_SIZE, missing_size),
-                                          (DET_SYM, missing_det)) if missing]
             result.setdefault("filled_in", []).append({"metrics": added, "code": code})
             _write_json(result_path, result)
         return result
+    configs = _stage_configs(suite, budget, seed, variant, work, device)
+    settings = _run_settings(suite, budget, configs)
     t0 = time.perf_counter()
     stages = []
     for i, cfg in enumerate(configs):
@@ -613,13 +623,14 @@ def _trained(last_stage: Any, device: str) -> tuple[torch.nn.Module, Any, Any, t
 
 
 def import_runs(paths: list[Path], suite: str, budget: str, plan: list[tuple[int, str]], work: Path) -> list[str]:
-    """Write the finished runs of earlier results files into ``work`` as if trained there.
+    """Write the finished runs of earlier results files into ``work``, marked ``imported_from``.
 
     Only runs of the plan are taken, and a run the work folder already has is kept (it is the one
-    trained here). A file of another suite or budget, a run in two files, a run that records no
-    settings, or one without the diagnostics that a resumed run would add from its checkpoints
-    (which an imported run lacks) is refused, before anything is written. Returns what was done,
-    a line per run."""
+    trained here). Refused, before anything is written: a file of another suite or budget, a run in
+    two files, a run that records no settings or other settings than the budget's now, one without
+    the diagnostics that a resumed run would add from its checkpoints (which an imported run
+    lacks), and one whose run folder here holds an unfinished run. Returns what was done, a line
+    per run."""
     planned, lines, taken = set(plan), [], []
     for path in paths:  # everything is checked before anything is written
         doc = json.loads(Path(path).read_text())
@@ -627,7 +638,10 @@ def import_runs(paths: list[Path], suite: str, budget: str, plan: list[tuple[int
             if doc.get(field) != want:
                 raise ValueError(f"--runs-from {path}: its {field} is {doc.get(field)!r}, expected {want!r} "
                                  f"(this invocation's --{field})")
-        for run in doc.get("runs", []):
+        for i, run in enumerate(doc.get("runs", [])):
+            lacking = [k for k in ("seed", "variant", "metrics") if k not in run]
+            if lacking:
+                raise ValueError(f"--runs-from {path}: runs[{i}] has no {', '.join(lacking)}: not a results file's run")
             key, name = (run["seed"], run["variant"]), f"seed {run['seed']} {run['variant']}"
             if key not in planned:
                 lines.append(f"{name}: not in this plan, not taken")
@@ -635,6 +649,11 @@ def import_runs(paths: list[Path], suite: str, budget: str, plan: list[tuple[int
             if "settings" not in run:
                 raise ValueError(f"--runs-from {path}: {name} records no settings, so it cannot be checked against "
                                  f"budget {budget!r}'s: train it here")
+            configs = _stage_configs(suite, budget, *key, work, "cpu", check_files=False)
+            changed = _settings_differences(run["settings"], _run_settings(suite, budget, configs))
+            if changed:
+                raise ValueError(f"--runs-from {path}: {name} was trained with other settings than budget {budget!r} "
+                                 f"gives now ({', '.join(changed)} differ): train it here")
             missing = [k for k in (TRAIN_FIT, GT_SYM, DET_SYM) if k not in run["metrics"]]
             if missing:
                 raise ValueError(f"--runs-from {path}: {name} lacks {', '.join(missing)}, which a resumed run gets "
@@ -642,6 +661,10 @@ def import_runs(paths: list[Path], suite: str, budget: str, plan: list[tuple[int
             twice = [p for p, k, _, _ in taken if k == key]
             if twice:
                 raise ValueError(f"--runs-from: {name} is in {twice[0]} and in {path}; give one of them")
+            run_dir = _run_dir(work, suite, budget, *key)
+            if run_dir.is_dir() and not (run_dir / "result.json").exists() and any(run_dir.iterdir()):
+                raise ValueError(f"--runs-from {path}: {name} has an unfinished run in {run_dir}: finish it (run "
+                                 "without --runs-from) or delete that folder")
             taken.append((path, key, name, run))
     for path, key, name, run in taken:
         dest = _run_dir(work, suite, budget, *key) / "result.json"
@@ -649,7 +672,8 @@ def import_runs(paths: list[Path], suite: str, budget: str, plan: list[tuple[int
             lines.append(f"{name}: the work folder has it already, kept")
             continue
         dest.parent.mkdir(parents=True, exist_ok=True)
-        _write_json(dest, run)
+        source = Path(path).resolve()
+        _write_json(dest, {**run, IMPORTED: str(source.relative_to(ROOT) if source.is_relative_to(ROOT) else path)})
         lines.append(f"{name}: taken from {path}")
     return lines
 
@@ -737,18 +761,17 @@ def per_object(results: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, A
 
 def by_box_size(results: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
     """Per learned variant: the GT-box median rotation errors on the test split by thirds of box size
-    (smallest first), over the runs that have them (``runs``; a run imported from before the
-    breakdown has none), with the thirds' size range over those runs."""
+    (smallest first), over the runs that have all three (``runs``; a run imported from before the
+    breakdown has none, one of fewer than three instances fewer parts), with the thirds' size range
+    over those runs."""
     out: dict[str, list[dict[str, Any]]] = {}
     for name, metrics in _table_rows(results).items():
-        runs = [m[GT_BY_SIZE] for m in metrics if GT_BY_SIZE in m] if name in VARIANTS else []
-        if not runs:
-            continue
-        out[name] = [{"rot": _stats([r[i]["median_rotation_error_deg"] for r in runs if len(r) > i]),
-                      "sym": _stats([r[i]["median_rotation_error_sym_deg"] for r in runs if len(r) > i]),
-                      "min_box_px": min(r[i]["min_box_px"] for r in runs if len(r) > i),
-                      "max_box_px": max(r[i]["max_box_px"] for r in runs if len(r) > i), "runs": len(runs)}
-                     for i in range(max(len(r) for r in runs))]
+        runs = [m[GT_BY_SIZE] for m in metrics if len(m.get(GT_BY_SIZE, ())) == 3] if name in VARIANTS else []
+        if runs:
+            out[name] = [{"rot": _stats([r[i]["median_rotation_error_deg"] for r in runs]),
+                          "sym": _stats([r[i]["median_rotation_error_sym_deg"] for r in runs]),
+                          "min_box_px": min(r[i]["min_box_px"] for r in runs),
+                          "max_box_px": max(r[i]["max_box_px"] for r in runs), "runs": len(runs)} for i in range(3)]
     return out
 
 
@@ -949,6 +972,10 @@ def _markdown(doc: dict[str, Any]) -> str:
         m = r["metrics"]
         lines.append(f"| {r['seed']} | {r['variant']} | {cell(m.get('auc_add'))} | {cell(m.get('auc_adds'))} | "
                      f"{cell(m.get('median_rotation_error_deg'))} | {cell(m['train_minutes'])} |")
+    imported = [f"seed {r['seed']} {r['variant']} (`{r[IMPORTED]}`)" for r in doc["runs"] if IMPORTED in r]
+    if imported:
+        lines += ["", "Taken from earlier results files (`--runs-from`), not trained by this invocation: "
+                  + ", ".join(imported) + "."]
     lines += ["", f"![accuracy curves]({_stem(doc['suite'], doc['budget'])}_curves.png)", ""]
     return "\n".join(lines)
 
@@ -977,21 +1004,16 @@ def _per_object_lines(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
 
 
 def _by_size_lines(table: dict[str, list[dict[str, Any]]]) -> list[str]:
-    """The GT-box rotation errors by box size (empty without them)."""
+    """The GT-box rotation errors by thirds of box size (empty without them)."""
     if not table:
         return []
-    parts = max(len(row) for row in table.values())
-    names = ["smallest third", "middle third", "largest third"]
-    if parts != 3:
-        names = [f"part {i + 1}" for i in range(parts)]
     lines = ["", "Median rotation error (deg) on the test split's ground-truth boxes by box size (the square root of "
              "the box's area in pixels; the instances in thirds, smallest first), mean over the runs that have it, "
              "plain / symmetry-aware, and the third's size range over those runs.", "",
-             "| variant | runs | " + " | ".join(names) + " |",
-             "| --- | ---: | " + " | ".join("---:" for _ in names) + " |"]
+             "| variant | runs | smallest third | middle third | largest third |", "| --- | ---: | ---: | ---: | ---: |"]
     for name, row in table.items():
         cells = [f"{p['rot']['mean']:.1f} / {p['sym']['mean']:.1f} ({p['min_box_px']:.0f}-{p['max_box_px']:.0f} px)"
-                 for p in row] + ["-"] * (parts - len(row))
+                 for p in row]
         lines.append(f"| {name} | {row[0]['runs']} | " + " | ".join(cells) + " |")
     return lines
 

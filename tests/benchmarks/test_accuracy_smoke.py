@@ -8,6 +8,7 @@ there and finite where it must be, and the plan / target logic on hand-made tabl
 import importlib.util
 import json
 import math
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -60,7 +61,7 @@ def test_smoke_run_writes_every_number(smoke):
             assert (sym is None) == (plain is None) and (sym is None or sym <= plain + 1e-9), (part, plain, sym)
             assert m["gt_per_object"] and all(v["num_instances"] > 0 for v in m["gt_per_object"].values())
             thirds = m["gt_by_box_size"]  # every GT box once, in thirds of size, smallest first
-            assert len(thirds) == 3 and [t["min_box_px"] <= t["max_box_px"] for t in thirds] == [True] * 3
+            assert len(thirds) == 3
             edges = [t[k] for t in thirds for k in ("min_box_px", "max_box_px")]
             assert edges == sorted(edges)
             assert sum(t["num_instances"] for t in thirds) == sum(
@@ -105,8 +106,9 @@ def test_second_invocation_resumes(smoke):
     proc = _run(tmp)
     assert proc.returncode == 0 and "seed 0 direct" not in proc.stdout, proc.stderr[-3000:]
     back = json.loads(result.read_text())
-    assert [f["metrics"] for f in back["filled_in"]] == [[
-        "train_gt_median_rotation_error_deg", "gt_median_rotation_error_sym_deg", "median_rotation_error_sym_deg"]]
+    assert [f["metrics"] for f in back["filled_in"]] == [[  # what was added, and nothing the run had is redone
+        "train_gt_median_rotation_error_deg", "gt_median_rotation_error_sym_deg", "gt_per_object",
+        "median_rotation_error_sym_deg"]]
     assert len(back["filled_in"][0]["code"]["commit"] or "x" * 40) == 40
     for part in ("metrics", "box_only", "box_only_zero"):
         assert back[part].keys() == full[part].keys()
@@ -179,7 +181,10 @@ def test_runs_from_an_earlier_report_are_reported_without_training_them(smoke, t
     assert not (tmp_path / "work" / "tabletop" / "smoke" / "data_seed0").exists()  # nor any data drawn
     assert f"seed 0 roi_nl: taken from {report}" in proc.stdout
     again = json.loads((tmp_path / "out" / "accuracy_smoke.json").read_text())
+    assert [r.pop("imported_from") for r in again["runs"]] == [str(report)] * 2  # marked, outside the project
     assert again["complete"] and again["runs"] == doc["runs"] and again["table"] == doc["table"]
+    md = (tmp_path / "out" / "accuracy_smoke.md").read_text()
+    assert f"not trained by this invocation: seed 0 roi_nl (`{report}`), seed 0 direct (`{report}`)." in md
     # The work folder's own run is kept; a run outside the plan is not taken.
     proc = _run(tmp_path, "--runs-from", str(report), "--variants", "roi_nl")
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -199,18 +204,29 @@ def test_runs_from_an_earlier_report_are_reported_without_training_them(smoke, t
 
 @pytest.mark.slow
 def test_runs_from_a_file_of_other_settings_is_refused(smoke, tmp_path):
-    tmp, doc, _ = smoke
+    _, doc, _ = smoke
     other = tmp_path / "other.json"
     other.write_text(json.dumps({**doc, "budget": "cpu"}))
     proc = _run(tmp_path, "--runs-from", str(other))
     assert proc.returncode == 2 and f"--runs-from {other}: its budget is 'cpu', expected 'smoke'" in proc.stderr
-    # A run whose recorded settings are not the budget's now is refused as a resumed one is.
+    # A run whose recorded settings are not the budget's now is refused as a resumed one is, and
+    # none of the file's runs is written.
     edited = json.loads(json.dumps(doc))
-    edited["runs"][0]["settings"]["data"]["train_images"] += 1
+    edited["runs"][1]["settings"]["data"]["train_images"] += 1
     other.write_text(json.dumps(edited))
     proc = _run(tmp_path, "--runs-from", str(other))
-    assert proc.returncode != 0
-    assert "this run was trained with other settings than budget 'smoke' gives now (data train_images" in proc.stderr
+    assert proc.returncode == 2
+    assert (f"--runs-from {other}: seed 0 direct was trained with other settings than budget 'smoke' gives now "
+            "(data train_images differ)") in proc.stderr
+    assert not (tmp_path / "work" / "tabletop" / "smoke" / "seed0" / "roi_nl").exists()
+    # An unfinished run here is not replaced by an imported one.
+    unfinished = tmp_path / "fresh" / "work" / "tabletop" / "smoke" / "seed0" / "direct" / "pose"
+    unfinished.mkdir(parents=True)
+    (unfinished / "checkpoint.pt").write_bytes(b"")
+    other.write_text(json.dumps(doc))
+    proc = _run(tmp_path / "fresh", "--runs-from", str(other))
+    assert proc.returncode == 2 and "seed 0 direct has an unfinished run in" in proc.stderr
+    shutil.rmtree(unfinished.parent)
     # A run from before the diagnostics cannot get them without its checkpoints, nor one without
     # settings be checked; nothing of such a file is written.
     old = json.loads(json.dumps(doc))
@@ -229,6 +245,25 @@ def test_runs_from_a_file_of_other_settings_is_refused(smoke, tmp_path):
     other.write_text(json.dumps(doc))
     proc = _run(tmp_path / "fresh", "--runs-from", str(other), str(other))
     assert proc.returncode == 2 and f"seed 0 roi_nl is in {other} and in {other}; give one of them" in proc.stderr
+
+
+def test_runs_from_continuing_budgets_need_none_of_the_runs_they_continue(tmp_path):
+    # A budget that continues a detector or a run of another budget needs that budget's files to
+    # train, not to report an imported run: the work folder may hold nothing else.
+    acc = _load_module()
+    for budget in ("smoke-long-continued", "smoke-long-finetune"):
+        configs = acc._stage_configs("tabletop", budget, 0, "roi_nl", tmp_path / "w", "cpu", check_files=False)
+        run = {"seed": 0, "variant": "roi_nl", "settings": acc._run_settings("tabletop", budget, configs),
+               "metrics": {acc.TRAIN_FIT: 20.0, acc.GT_SYM: 30.0, acc.DET_SYM: 40.0}}
+        report = tmp_path / f"{budget}.json"
+        report.write_text(json.dumps({"suite": "tabletop", "budget": budget, "runs": [run]}))
+        work = tmp_path / budget
+        assert acc.import_runs([report], "tabletop", budget, [(0, "roi_nl")], work) == [
+            f"seed 0 roi_nl: taken from {report}"]
+        result = acc.run_one("tabletop", budget, 0, "roi_nl", work, "cpu", {"commit": None, "dirty": False})
+        assert result["imported_from"] == str(report) and result["metrics"] == run["metrics"]
+        with pytest.raises(FileNotFoundError):  # training there would still need them
+            acc._stage_configs("tabletop", budget, 0, "roi_nl", work, "cpu")
 
 
 def test_results_files_of_each_suite_and_budget_have_their_own_name():

@@ -229,3 +229,13 @@ def test_pose_errors_on_gt_boxes_by_box_size_thirds_against_numpy():
         assert part["median_rotation_error_sym_deg"] == pytest.approx(part["median_rotation_error_deg"], abs=1e-9)
         assert part["median_translation_error_m"] == pytest.approx(np.median(dist[idx]), abs=1e-6)
     assert parts[0]["max_box_px"] < parts[1]["min_box_px"] and parts[1]["max_box_px"] < parts[2]["min_box_px"]
+
+    # Equal sizes across a third's edge are split by dataset order: the first ones go to the smaller third.
+    wh[[2, 3]] = [[20.0, 20.0], [20.0, 20.0]]  # sizes now 20, 90, 20, 20, 32, 60, 4: sorted 4, 20, 20 | 20, 32 | ...
+    targets[0]["boxes"] = torch.from_numpy(np.c_[np.full((4, 2), 5.0), 5.0 + wh[:4]]).float()
+    parts = pose_errors_on_gt_boxes(_FixedPoses(objects, predictions), _Items(targets),
+                                    torch.device("cpu"))["by_box_size"]
+    first, second = np.array([6, 0, 2]), np.array([3, 4])  # the box of index 3 is the third 20 in order
+    assert parts[0]["max_box_px"] == pytest.approx(20.0) and parts[1]["min_box_px"] == pytest.approx(20.0)
+    assert parts[0]["median_rotation_error_deg"] == pytest.approx(np.median(raw[first]), abs=1e-3)
+    assert parts[1]["median_rotation_error_deg"] == pytest.approx(np.median(raw[second]), abs=1e-3)
