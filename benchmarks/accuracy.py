@@ -1010,7 +1010,8 @@ def _by_size_lines(table: dict[str, list[dict[str, Any]]]) -> list[str]:
     lines = ["", "Median rotation error (deg) on the test split's ground-truth boxes by box size (the square root of "
              "the box's area in pixels; the instances in thirds, smallest first), mean over the runs that have it, "
              "plain / symmetry-aware, and the third's size range over those runs.", "",
-             "| variant | runs | smallest third | middle third | largest third |", "| --- | ---: | ---: | ---: | ---: |"]
+             "| variant | runs | smallest third | middle third | largest third |",
+             "| --- | ---: | ---: | ---: | ---: |"]
     for name, row in table.items():
         cells = [f"{p['rot']['mean']:.1f} / {p['sym']['mean']:.1f} ({p['min_box_px']:.0f}-{p['max_box_px']:.0f} px)"
                  for p in row]
