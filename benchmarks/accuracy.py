@@ -494,8 +494,7 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
     result_path = run_dir / "result.json"
     if result_path.exists():
         result = json.loads(result_path.read_text())
-        configs = _stage_configs(suite, budget, seed, variant, work, device, check_files=False)
-        changed = _settings_differences(result["settings"], _run_settings(suite, budget, configs)) \
+        changed = _changed_settings(result["settings"], suite, budget, seed, variant, work) \
             if "settings" in result else []
         if changed:
             # The budget or a recipe changed since this run was trained: its numbers are not this budget's.
@@ -601,6 +600,14 @@ def _settings_differences(old: dict[str, Any], new: dict[str, Any]) -> list[str]
     return sorted(changed)
 
 
+def _changed_settings(recorded: dict[str, Any], suite: str, budget: str, seed: int, variant: str,
+                      work: Path) -> list[str]:
+    """The settings a finished run records (``recorded``) that differ from what ``budget`` gives now
+    (:func:`_settings_differences`); needs none of the run's files (``check_files=False``)."""
+    configs = _stage_configs(suite, budget, seed, variant, work, "cpu", check_files=False)  # device: resume-safe
+    return _settings_differences(recorded, _run_settings(suite, budget, configs))
+
+
 def _floor_models(model: torch.nn.Module, rot: torch.Tensor, trans: torch.Tensor) -> tuple[tuple[str, Any], ...]:
     """The box-only floors of a trained model, by result key: its copies with the fitted constant
     codes ``rot``, ``trans`` and with the identity-and-zero code."""
@@ -649,8 +656,7 @@ def import_runs(paths: list[Path], suite: str, budget: str, plan: list[tuple[int
             if "settings" not in run:
                 raise ValueError(f"--runs-from {path}: {name} records no settings, so it cannot be checked against "
                                  f"budget {budget!r}'s: train it here")
-            configs = _stage_configs(suite, budget, *key, work, "cpu", check_files=False)
-            changed = _settings_differences(run["settings"], _run_settings(suite, budget, configs))
+            changed = _changed_settings(run["settings"], suite, budget, *key, work)
             if changed:
                 raise ValueError(f"--runs-from {path}: {name} was trained with other settings than budget {budget!r} "
                                  f"gives now ({', '.join(changed)} differ): train it here")
