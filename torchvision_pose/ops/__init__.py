@@ -33,6 +33,7 @@ from torchvision_pose.ops.pose_coder import (
     encode_pose,
     encode_pose_direct,
 )
+from torchvision_pose.ops.roi_pooling import AllLevelsRoIAlign
 from torchvision_pose.ops.roi_camera import roi_homography, roi_intrinsics, roi_rotation
 from torchvision_pose.ops.rotations import (
     matrix_to_quaternion,
@@ -61,4 +62,5 @@ __all__ = [
     "symmetric_point_matching_loss",
     "corner_reprojection_loss",
     "NonLocalBlock2d",
+    "AllLevelsRoIAlign",
 ]
