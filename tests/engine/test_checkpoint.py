@@ -164,6 +164,15 @@ def test_checkpoint_from_before_pose_roi_output_size_reads_as_14():
         check_compatible(ckpt, builder_kwargs={**ckpt["builder_kwargs"], "pose_roi_output_size": 7})
 
 
+def test_checkpoint_from_before_pose_roi_all_levels_reads_as_one_level():
+    ckpt = _ckpt(rotation="quat")
+    assert "pose_roi_all_levels" not in ckpt["builder_kwargs"]
+    check_compatible(ckpt, builder_kwargs={**ckpt["builder_kwargs"], "pose_roi_all_levels": False})
+    # the same weights, another function of them: not to be mixed up silently
+    with pytest.raises(IncompatibleCheckpointError, match="pose_roi_all_levels=False instead of True"):
+        check_compatible(ckpt, builder_kwargs={**ckpt["builder_kwargs"], "pose_roi_all_levels": True})
+
+
 def test_an_added_argument_given_as_its_default_matches_it_left_unset():
     # Both ways round: a checkpoint that records the default explicitly matches a config that
     # leaves it out, and a None that stands for the default matches the default.

@@ -11,7 +11,7 @@ from torchvision_pose.engine.config import TrainConfig
 from torchvision_pose.engine.feature_cache import FeatureCache, PoseBranchOnFeatures, cache_pose_features
 from torchvision_pose.models import posercnn_loss, posercnn_resnet18_fpn, set_trainable
 from torchvision_pose.objects import ObjectSet
-from torchvision_pose.ops import PoseCoder
+from torchvision_pose.ops import AllLevelsRoIAlign, PoseCoder
 
 
 def _model(**kwargs):
@@ -52,13 +52,15 @@ def _live_pose_loss(model, image, target):
                          PoseCoder(heads.rotation_repr, heads.pose_parameterization))
 
 
-@pytest.mark.parametrize("pose_roi_output_size", [14, 7])
-def test_cached_features_give_the_live_features_pose_loss(pose_roi_output_size):
+@pytest.mark.parametrize(("pose_roi_output_size", "all_levels"), [(14, False), (7, False), (7, True)])
+def test_cached_features_give_the_live_features_pose_loss(pose_roi_output_size, all_levels):
     # Zero jitter: every pose RoI is the ground-truth box, so the cached branch's loss must be the
-    # loss computed from features recomputed now, in the resized image's frame (with either pooler size).
+    # loss computed from features recomputed now, in the resized image's frame (with either pooler
+    # size, and with the pooler that reads every level).
     model = _model(pose_jitter_scale=0.0, pose_jitter_shift=0.0, pose_gt_jitter=1,
-                   pose_roi_output_size=pose_roi_output_size)
+                   pose_roi_output_size=pose_roi_output_size, pose_roi_all_levels=all_levels)
     assert model.roi_heads.pose_roi_pool.output_size == (pose_roi_output_size,) * 2
+    assert isinstance(model.roi_heads.pose_roi_pool, AllLevelsRoIAlign) == all_levels
     items = _items()
     for dtype, tol in ((torch.float32, 1e-5), (torch.float16, 2e-2)):
         cache = cache_pose_features(model, items, dtype=dtype)

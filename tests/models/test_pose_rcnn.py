@@ -38,6 +38,7 @@ from torchvision_pose.models import (
 )
 from torchvision_pose.models.pose_rcnn import _load_detector_weights
 from torchvision_pose.objects import ObjectSet
+from torchvision_pose.ops import AllLevelsRoIAlign
 from torchvision_pose.ops import NonLocalBlock2d, PoseCoder, quaternion_to_matrix
 
 POSE_KEYS = {"boxes", "labels", "scores", "rotations", "quaternions", "translations"}
@@ -98,8 +99,10 @@ class TestTraining:
             dict(pose_parameterization="direct"),
             dict(non_local_scale=True),
             dict(pose_roi_output_size=7),
+            dict(pose_roi_output_size=7, pose_roi_all_levels=True),
         ],
-        ids=["6d", "class_agnostic", "no_non_local", "symmetric+corners", "direct", "non_local_scale", "roi_7x7"],
+        ids=["6d", "class_agnostic", "no_non_local", "symmetric+corners", "direct", "non_local_scale", "roi_7x7",
+             "roi_7x7_all_levels"],
     )
     def test_options(self, objects, kwargs):
         model = tiny_model(objects, **kwargs).train()
@@ -108,6 +111,9 @@ class TestTraining:
         if "pose_roi_output_size" in kwargs:
             assert model.roi_heads.pose_roi_pool.output_size == (7, 7)
             assert model.roi_heads.pose_head.non_local is not None
+        if kwargs.get("pose_roi_all_levels"):
+            assert isinstance(model.roi_heads.pose_roi_pool, AllLevelsRoIAlign)
+            assert model.roi_heads.pose_roi_pool.featmap_names == model.roi_heads.box_roi_pool.featmap_names
         losses = model(images(), train_targets(objects))
         assert torch.isfinite(losses["loss_pose"]) and losses["loss_pose"] > 0
         losses["loss_pose"].backward()
@@ -138,6 +144,34 @@ class TestTraining:
         assert pooled.shape[-2:] == (7, 7)
         assert model.roi_heads.pose_head(pooled).shape[0] == 2
         assert tiny_model(objects).roi_heads.pose_roi_pool.output_size == (14, 14)
+
+    def test_pose_roi_all_levels_pools_every_level(self, objects):
+        # On an FPN's four levels (the tiny backbone has one): the same weights read with either
+        # pooler give the same detections and other poses, as the coarser levels now count too.
+        model = tiny_resnet18(objects, pose_roi_all_levels=True).eval()
+        pool = model.roi_heads.pose_roi_pool
+        assert isinstance(pool, AllLevelsRoIAlign) and pool.output_size == (14, 14) and pool.fusion == "max"
+        assert pool.featmap_names == ["0", "1", "2", "3"]
+        plain = tiny_resnet18(objects).eval()
+        assert isinstance(plain.roi_heads.pose_roi_pool, MultiScaleRoIAlign)
+        plain.load_state_dict(model.state_dict())
+        with torch.no_grad():
+            a, b = model(images(), intrinsics=camera()), plain(images(), intrinsics=camera())
+        assert sum(len(x["boxes"]) for x in a) > 0
+        for x, y in zip(a, b):
+            torch.testing.assert_close(x["boxes"], y["boxes"])
+        assert any(not torch.allclose(x["translations"], y["translations"]) for x, y in zip(a, b))
+        assert_valid_poses(a)
+
+    def test_pose_roi_all_levels_is_never_dropped(self, objects):
+        with pytest.raises(ValueError, match=r"pose_roi_all_levels=True builds the default pose RoI pooler, instead "
+                                             r"got box_only_pose=True"):
+            tiny_model(objects, box_only_pose=True, pose_roi_all_levels=True)
+        with pytest.raises(ValueError, match=r"instead got a given pose_roi_pool \(MultiScaleRoIAlign\); pass "
+                                             r"AllLevelsRoIAlign as pose_roi_pool instead"):
+            tiny_model(objects, pose_roi_pool=MultiScaleRoIAlign(["0"], 7, 2), pose_roi_all_levels=True)
+        with pytest.raises(ValueError, match=r"pose_roi_all_levels must be a bool, instead got 1"):
+            tiny_model(objects, pose_roi_all_levels=1)
 
     @pytest.mark.parametrize("size", [0, -3, 7.0, True, "7"])  # None is valid: the default 14
     def test_pose_roi_output_size_refuses_bad_values(self, objects, size):

@@ -63,7 +63,7 @@ from torchvision_pose.models.pose_heads import BoxOnlyPosePredictor, PoseHead, P
 from torchvision_pose.models.roi_heads import PoseRoIHeads, check_pose_targets
 from torchvision_pose.models.transform import PoseRCNNTransform
 from torchvision_pose.objects import ObjectSet
-from torchvision_pose.ops import PoseCoder
+from torchvision_pose.ops import AllLevelsRoIAlign, PoseCoder
 
 __all__ = [
     "PoseRCNN",
@@ -130,6 +130,7 @@ def _build_pose_branch(
     pose_head: Optional[nn.Module],
     pose_predictor: Optional[nn.Module],
     pose_roi_output_size: Optional[int],
+    pose_roi_all_levels: bool,
     rotation_repr: str,
     pose_parameterization: str,
     non_local: bool,
@@ -150,6 +151,12 @@ def _build_pose_branch(
     if size is not None and pose_roi_pool is not None:
         raise ValueError(f"pose_roi_output_size={size} sizes the default pose RoI pooler, instead got a given "
                          f"pose_roi_pool ({type(pose_roi_pool).__name__}); set its output_size instead")
+    if not isinstance(pose_roi_all_levels, bool):
+        raise ValueError(f"pose_roi_all_levels must be a bool, instead got {pose_roi_all_levels!r}")
+    if pose_roi_all_levels and (box_only_pose or pose_roi_pool is not None):
+        given = "box_only_pose=True" if box_only_pose else f"a given pose_roi_pool ({type(pose_roi_pool).__name__})"
+        raise ValueError(f"pose_roi_all_levels=True builds the default pose RoI pooler, instead got {given}; pass "
+                         "AllLevelsRoIAlign as pose_roi_pool instead")
     coder = PoseCoder(rotation_repr, pose_parameterization)
     head_scales = isinstance(pose_head, PoseHead) and pose_head.has_non_local and pose_head.non_local.use_scale
     if non_local_scale and (box_only_pose or (pose_head is not None and not head_scales)):
@@ -169,6 +176,8 @@ def _build_pose_branch(
             pose_roi_pool = MultiScaleRoIAlign(featmap_names=featmap_names, output_size=1, sampling_ratio=1)
         pose_head = nn.Flatten(start_dim=1)
         pose_predictor = BoxOnlyPosePredictor(coder.rotation_dim)
+    if pose_roi_pool is None and pose_roi_all_levels:
+        pose_roi_pool = AllLevelsRoIAlign(featmap_names, output_size=size or 14, sampling_ratio=2)
     if pose_roi_pool is None:
         pose_roi_pool = MultiScaleRoIAlign(featmap_names=featmap_names, output_size=size or 14, sampling_ratio=2)
     if pose_head is None:
@@ -289,6 +298,12 @@ class PoseRCNN(FasterRCNN):
         pose_roi_output_size: side of the default pose RoI pooler's output (``None``: 14). 7
             takes about a quarter of the multiply-adds per detection (20 against 78 MMAC: the
             non-local block's affinity is 49x49 instead of 196x196; :class:`PoseHead`).
+        pose_roi_all_levels: the default pose RoI pooler reads every RoI from all of the box
+            pooler's levels and keeps the per-position maximum
+            (:class:`~torchvision_pose.ops.AllLevelsRoIAlign`, PANet's adaptive feature pooling)
+            instead of one level chosen by the box's size (torchvision's ``MultiScaleRoIAlign``).
+            On small images the size rule puts every object on the finest level; this lets the
+            head see the coarser levels too. Costs one ``roi_align`` per level.
         rotation_repr: ``"quat"`` (default) or ``"6d"``.
         pose_parameterization: ``"roi"`` (default: codes in the RoI's virtual camera, the paper's
             normalization) or ``"direct"`` (egocentric rotation, image-plane offset and log depth,
@@ -328,6 +343,7 @@ class PoseRCNN(FasterRCNN):
         pose_head: Optional[nn.Module] = None,
         pose_predictor: Optional[nn.Module] = None,
         pose_roi_output_size: Optional[int] = None,
+        pose_roi_all_levels: bool = False,
         rotation_repr: str = "quat",
         pose_parameterization: str = "roi",
         non_local: bool = True,
@@ -371,6 +387,7 @@ class PoseRCNN(FasterRCNN):
             pose_head=pose_head,
             pose_predictor=pose_predictor,
             pose_roi_output_size=pose_roi_output_size,
+            pose_roi_all_levels=pose_roi_all_levels,
             rotation_repr=rotation_repr,
             pose_parameterization=pose_parameterization,
             non_local=non_local,
@@ -591,6 +608,7 @@ def add_pose_head(
     pose_head: Optional[nn.Module] = None,
     pose_predictor: Optional[nn.Module] = None,
     pose_roi_output_size: Optional[int] = None,
+    pose_roi_all_levels: bool = False,
     rotation_repr: str = "quat",
     pose_parameterization: str = "roi",
     non_local: bool = True,
@@ -652,6 +670,7 @@ def add_pose_head(
         pose_head=pose_head,
         pose_predictor=pose_predictor,
         pose_roi_output_size=pose_roi_output_size,
+        pose_roi_all_levels=pose_roi_all_levels,
         rotation_repr=rotation_repr,
         pose_parameterization=pose_parameterization,
         non_local=non_local,
