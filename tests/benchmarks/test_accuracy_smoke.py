@@ -279,7 +279,8 @@ def test_plan_runs_the_comparison_with_every_seed_and_extras_once():
     acc = _load_module()
     plan = acc.planned_runs([0, 1], list(acc.VARIANTS))
     assert plan == [(0, "roi_nl"), (0, "roi"), (0, "direct"), (0, "roi_nl_sym"), (0, "roi_nl_6d"),
-                    (0, "roi_nl_scaled"), (0, "roi_nl_wide"), (0, "roi_nl_7x7"), (1, "roi_nl"), (1, "roi"),
+                    (0, "roi_nl_scaled"), (0, "roi_nl_wide"), (0, "roi_nl_7x7"), (0, "roi_nl_7x7_all"),
+                    (1, "roi_nl"), (1, "roi"),
                     (1, "direct"), (1, "roi_nl_scaled"), (1, "roi_nl_7x7")]
     assert acc.planned_runs([3], ["direct"]) == [(3, "direct")]
 
@@ -383,6 +384,9 @@ def test_a_variant_adds_its_model_kwargs_to_the_budgets(tmp_path):
     assert detector.model_kwargs == shared
     assert pose.model_kwargs == {**shared, "pose_roi_output_size": 7}
     assert pose.builder_kwargs()["pose_roi_output_size"] == 7
+    detector, pose = acc._stage_configs("tabletop", "cpu-long", 0, "roi_nl_7x7_all", tmp_path, "cpu")
+    assert detector.model_kwargs == shared
+    assert pose.model_kwargs == {**shared, "pose_roi_output_size": 7, "pose_roi_all_levels": True}
 
 
 @pytest.mark.slow
