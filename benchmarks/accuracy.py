@@ -26,9 +26,10 @@ Variants, trained with the same data, seed and budget, evaluated with ``PoseEval
    instead of 14x14, the cheaper head whose cost ``speed.py --pose-roi-output-size 7`` measures;
    run with every seed like 2-4, so that its accuracy cost can be told from the seed spread.
 9. ``roi_nl_7x7_all``, not in the paper: ``roi_nl_7x7`` with every RoI pooled from all FPN
-   levels and fused by the per-position max (``pose_roi_all_levels=True``, PANet's adaptive
-   feature pooling) instead of the one level its size picks (the finest, for every object here):
-   whether the coarser levels' features carry the rotation the finest one lacks.
+   levels and fused by the per-position max (``pose_roi_all_levels=True``, a parameter-free form
+   of PANet's adaptive feature pooling) instead of the one level its size picks (the finest, for
+   every object of the CPU budgets' 256x192 images): whether the coarser levels' features carry
+   the rotation the finest one lacks.
 
 The schedule of a budget (``BUDGETS``) is staged as the demo's: detector and pose head jointly,
 then the pose head alone on many jittered ground-truth RoIs (``docs/training.md``). Each run lives
@@ -111,9 +112,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # detection (speed.py --pose-roi-output-size 7), to test what the cheaper head costs in accuracy.
     "roi_nl_7x7": {"non_local": True, "model_kwargs": {"pose_roi_output_size": 7}},
     # Not in the paper: roi_nl_7x7 pooling each RoI from all FPN levels, fused by the max
-    # (AllLevelsRoIAlign), where the size rule puts every object of these small images on the
-    # finest level: whether coarser features are what rotation lacks. Pose branch only, so it starts
-    # from the same detector weights as every other variant.
+    # (AllLevelsRoIAlign), where the size rule puts every object of the CPU budgets' 256x192
+    # images on the finest level: whether coarser features are what rotation lacks. Pose branch
+    # only, so it starts from the same detector weights as every other variant.
     "roi_nl_7x7_all": {"non_local": True, "model_kwargs": {"pose_roi_output_size": 7, "pose_roi_all_levels": True}},
 }
 #: Variants run with every seed (the comparison the targets ask a spread for); the others run

@@ -38,8 +38,7 @@ from torchvision_pose.models import (
 )
 from torchvision_pose.models.pose_rcnn import _load_detector_weights
 from torchvision_pose.objects import ObjectSet
-from torchvision_pose.ops import AllLevelsRoIAlign
-from torchvision_pose.ops import NonLocalBlock2d, PoseCoder, quaternion_to_matrix
+from torchvision_pose.ops import AllLevelsRoIAlign, NonLocalBlock2d, PoseCoder, quaternion_to_matrix
 
 POSE_KEYS = {"boxes", "labels", "scores", "rotations", "quaternions", "translations"}
 
@@ -147,7 +146,7 @@ class TestTraining:
 
     def test_pose_roi_all_levels_pools_every_level(self, objects):
         # On an FPN's four levels (the tiny backbone has one): the same weights read with either
-        # pooler give the same detections and other poses, as the coarser levels now count too.
+        # pooler give the same detections but different poses, as the coarser levels now count too.
         model = tiny_resnet18(objects, pose_roi_all_levels=True).eval()
         pool = model.roi_heads.pose_roi_pool
         assert isinstance(pool, AllLevelsRoIAlign) and pool.output_size == (14, 14) and pool.fusion == "max"
@@ -411,6 +410,13 @@ class TestAddPoseHead:
             expected, got = detector(img)[0], model(img, intrinsics=camera())[0]
         for key in ("boxes", "labels", "scores"):
             assert torch.equal(expected[key], got[key])
+        # the pooler of every level reads the box pooler's levels of the given detector
+        all_levels = add_pose_head(detector, objects, pose_head_channels=32, pose_representation_size=64,
+                                   pose_roi_all_levels=True)
+        pool = all_levels.roi_heads.pose_roi_pool
+        assert isinstance(pool, AllLevelsRoIAlign) and pool.featmap_names == detector.roi_heads.box_roi_pool.featmap_names
+        with torch.no_grad():
+            assert torch.equal(all_levels(img, intrinsics=camera())[0]["boxes"], expected["boxes"])
 
     def test_copy_or_share(self, objects):
         detector = torchvision_detector()
@@ -524,9 +530,10 @@ def _script(model):
 
 
 class TestTorchScript:
-    @pytest.mark.parametrize("non_local, scale", [(False, False), (True, False), (True, True)])
-    def test_script_matches_eager(self, objects, non_local, scale):
-        model = tiny_model(objects, non_local=non_local, non_local_scale=scale).eval()
+    @pytest.mark.parametrize("non_local, scale, all_levels",
+                             [(False, False, False), (True, False, False), (True, True, False), (True, False, True)])
+    def test_script_matches_eager(self, objects, non_local, scale, all_levels):
+        model = tiny_model(objects, non_local=non_local, non_local_scale=scale, pose_roi_all_levels=all_levels).eval()
         scripted = _script(model)
         imgs = images()
         with torch.no_grad(), warnings.catch_warnings():

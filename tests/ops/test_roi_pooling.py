@@ -1,5 +1,7 @@
 """Tests of torchvision_pose/ops/roi_pooling.py: AllLevelsRoIAlign."""
 
+import warnings
+
 import pytest
 import torch
 from torch.autograd import gradcheck
@@ -71,14 +73,45 @@ class TestAllLevelsRoIAlign:
                     torch.testing.assert_close(out[k, ch], expected + 10.0 * ch, rtol=0, atol=1e-9)
                 k += 1
 
-    def test_one_level_is_torchvisions_multiscale_roi_align(self):
-        # A drop-in: on one level there is nothing to fuse, so it is MultiScaleRoIAlign exactly.
+    @pytest.mark.parametrize("shapes", [[(30, 45), (64, 96)], [(64, 192)], [(60, 90), (32, 190)]],
+                             ids=["largest_second", "wide", "tallest_first"])
+    def test_one_level_is_torchvisions_multiscale_roi_align(self, shapes):
+        # A drop-in: on one level there is nothing to fuse, so it is MultiScaleRoIAlign exactly,
+        # with the scale taken from the largest image's height whichever image that is (a wide
+        # image: from the height, not the width).
         torch.manual_seed(0)
-        x = {"0": torch.rand(2, 4, 16, 24)}
-        boxes = [torch.tensor([[4.0, 4.0, 40.0, 30.0], [10.0, 12.0, 90.0, 60.0]]), torch.tensor([[0.0, 0.0, 8.0, 6.0]])]
-        shapes = [(60, 90), (64, 96)]
+        h, w = max(s[0] for s in shapes), max(s[1] for s in shapes)
+        x = {"0": torch.rand(len(shapes), 4, (h + 3) // 4, (w + 3) // 4)}
+        all_boxes = [torch.tensor([[4.0, 4.0, 40.0, 30.0], [10.0, 12.0, 90.0, 60.0]]), torch.tensor([[0.0, 0.0, 8.0, 6.0]])]
+        boxes = all_boxes[:len(shapes)]
         expected = MultiScaleRoIAlign(["0"], 7, 2)(x, boxes, shapes)
         torch.testing.assert_close(AllLevelsRoIAlign(["0"], 7, 2)(x, boxes, shapes), expected, rtol=0, atol=0)
+
+    def test_boxes_keep_their_dtype_under_autocast(self):
+        # bfloat16 features, float32 boxes: roi_align's autocast computes in float32 with the exact
+        # boxes, as for MultiScaleRoIAlign (a cast of the boxes to bfloat16 would move x = 257.3 to 258).
+        torch.manual_seed(3)
+        x = {"0": torch.rand(1, 4, 80, 120).to(torch.bfloat16)}
+        boxes = [torch.tensor([[257.3, 101.7, 301.9, 180.2]])]
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            got = AllLevelsRoIAlign(["0"], 7, 2)(x, boxes, [(320, 480)])
+            expected = MultiScaleRoIAlign(["0"], 7, 2)(x, boxes, [(320, 480)])
+        torch.testing.assert_close(got, expected, rtol=0, atol=0)
+
+    def test_scripted_matches_eager(self):
+        torch.manual_seed(4)
+        pool = AllLevelsRoIAlign(list(STRIDES), 5, 2, fusion="mean")
+        x = {name: torch.rand(2, 3, IMAGE[0] // s, IMAGE[1] // s) for name, s in STRIDES.items()}
+        boxes = [torch.tensor([[4.0, 4.0, 40.0, 30.0]]), torch.tensor([[10.0, 12.0, 90.0, 60.0], [0.0, 0.0, 9.0, 9.0]])]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)  # torch.jit.script's deprecation notice
+            scripted = torch.jit.script(pool)
+        torch.testing.assert_close(scripted(x, boxes, [IMAGE, IMAGE]), pool(x, boxes, [IMAGE, IMAGE]))
+        # levels that x lacks are skipped, as MultiScaleRoIAlign skips them: the mean is over the others
+        two = {"0": x["0"], "1": x["1"]}
+        expected = AllLevelsRoIAlign(["0", "1"], 5, 2, fusion="mean")(two, boxes, [IMAGE, IMAGE])
+        torch.testing.assert_close(scripted(two, boxes, [IMAGE, IMAGE]), expected)
+        torch.testing.assert_close(pool(two, boxes, [IMAGE, IMAGE]), expected)
 
     def test_max_is_at_least_the_level_torchvision_picks(self):
         # MultiScaleRoIAlign reads each box from one of the levels, so the max over all of them can
@@ -95,9 +128,11 @@ class TestAllLevelsRoIAlign:
                                    MultiScaleRoIAlign(list(STRIDES), 7, 2)(low, [boxes[0][:1]], [IMAGE])[0])
 
     def test_no_boxes(self):
-        x = {"0": torch.rand(2, 4, 16, 24), "1": torch.rand(2, 4, 8, 12)}
+        x = {"0": torch.rand(2, 4, 16, 24, requires_grad=True), "1": torch.rand(2, 4, 8, 12)}
         out = AllLevelsRoIAlign(["0", "1"], 7, 2)(x, [torch.zeros(0, 4), torch.zeros(0, 4)], [IMAGE, IMAGE])
-        assert out.shape == (0, 4, 7, 7)
+        assert out.shape == (0, 4, 7, 7) and out.dtype == torch.float32
+        out.sum().backward()
+        assert x["0"].grad is not None and (x["0"].grad == 0).all()
 
     @pytest.mark.parametrize("fusion", ["max", "mean"])
     def test_gradcheck(self, fusion):
@@ -133,16 +168,17 @@ class TestAllLevelsRoIAlign:
     def test_refuses_bad_input(self):
         pool = AllLevelsRoIAlign(["0", "1"], 7, 2)
         box = [torch.tensor([[0.0, 0.0, 8.0, 8.0]])]
-        with pytest.raises(ValueError, match=r"x must hold the levels \['0', '1'\], instead got keys \['0'\] "
-                                             r"\(missing \['1'\]\)"):
-            pool({"0": torch.rand(1, 4, 16, 24)}, box, [IMAGE])
-        with pytest.raises(ValueError, match=r"the levels must have the same channels, instead got \[4, 8\]"):
+        with pytest.raises(ValueError, match=r"x must hold at least one of the levels \['0', '1'\], instead got "
+                                             r"keys \['2', 'pool'\]"):
+            pool({"2": torch.rand(1, 4, 4, 6), "pool": torch.rand(1, 4, 2, 3)}, box, [IMAGE])
+        with pytest.raises(ValueError, match=r"the levels must have the same channels, instead got 8 for level '1' "
+                                             r"and 4 for the ones before it"):
             pool({"0": torch.rand(1, 4, 16, 24), "1": torch.rand(1, 8, 8, 12)}, box, [IMAGE])
         with pytest.raises(ValueError, match=r"one entry per image, instead got 1 and 2"):
             pool({"0": torch.rand(1, 4, 16, 24), "1": torch.rand(1, 4, 8, 12)}, box, [IMAGE, IMAGE])
-        with pytest.raises(ValueError, match=r"feature map '1' must have one power-of-two scale against the image, "
-                                             r"instead got \(8, 24\) for an image of \(64, 96\)"):
-            pool({"0": torch.rand(1, 4, 16, 24), "1": torch.rand(1, 4, 8, 24)}, box, [IMAGE])
+        with pytest.raises(ValueError, match=r"image_shapes must hold one \(height, width\) per image, instead got "
+                                             r"an empty list"):
+            pool({"0": torch.rand(0, 4, 16, 24), "1": torch.rand(0, 4, 8, 12)}, [], [])
 
     def test_repr_names_the_settings(self):
         assert "fusion='mean'" in repr(AllLevelsRoIAlign(["0"], 7, 2, fusion="mean"))

@@ -452,7 +452,8 @@ class PoseRoIHeads(RoIHeads):
 
     Args:
         box_roi_pool ... keypoint_predictor: as torchvision's ``RoIHeads``.
-        pose_roi_pool: RoI pooler of the pose branch (a ``MultiScaleRoIAlign``).
+        pose_roi_pool: RoI pooler of the pose branch (a ``MultiScaleRoIAlign``, or any module
+            called as one, e.g. :class:`~torchvision_pose.ops.AllLevelsRoIAlign`).
         pose_head: pooled features ``(R, C, S, S)`` -> ``(R, F)`` (a :class:`PoseHead`).
         pose_predictor: ``(R, F)`` -> ``(rot_codes (R, K, D), trans_codes (R, K, 3))``
             (a :class:`PosePredictor` or :class:`BoxOnlyPosePredictor`).

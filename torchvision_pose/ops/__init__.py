@@ -33,8 +33,8 @@ from torchvision_pose.ops.pose_coder import (
     encode_pose,
     encode_pose_direct,
 )
-from torchvision_pose.ops.roi_pooling import AllLevelsRoIAlign
 from torchvision_pose.ops.roi_camera import roi_homography, roi_intrinsics, roi_rotation
+from torchvision_pose.ops.roi_pooling import AllLevelsRoIAlign
 from torchvision_pose.ops.rotations import (
     matrix_to_quaternion,
     matrix_to_rotation_6d,

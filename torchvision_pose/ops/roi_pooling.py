@@ -1,18 +1,17 @@
-"""RoI pooling from every FPN level at once, fused per position (Liu et al., "Path Aggregation Network
-for Instance Segmentation", CVPR 2018, "adaptive feature pooling").
+"""RoI pooling from every FPN level at once, fused per position: a parameter-free form of the
+"adaptive feature pooling" of Liu et al., "Path Aggregation Network for Instance Segmentation"
+(CVPR 2018), which passes each level's pooled grid through its own layer before the fusion.
 
 torchvision's :class:`~torchvision.ops.MultiScaleRoIAlign` reads each box from one level, chosen
-by the box's size (Lin et al., FPN, Eq. 1): on small images every object lands on the finest level,
-whose features come from the shallowest backbone stage plus the top-down path. Pooling the box from
-all levels and keeping the per-position maximum lets the head see the coarser levels' larger
-receptive fields too, at the cost of one ``roi_align`` per level (small against the head that
-follows).
-"""
+by the box's size (Lin et al., FPN, Eq. 1): a box under 112 px (the square root of its area) reads
+the finest level, whose features come from the shallowest backbone stage plus the top-down path.
+Pooling the box from all levels and keeping the per-position maximum lets the head see the
+coarser levels' larger receptive fields too, at the cost of one ``roi_align`` per level (small
+against the head that follows)."""
 
 from __future__ import annotations
 
-import math
-from typing import Union
+from typing import Optional, Union
 
 import torch
 from torch import Tensor, nn
@@ -23,16 +22,18 @@ __all__ = ["AllLevelsRoIAlign"]
 _FUSIONS = ("max", "mean")
 
 
-def _level_scale(feature: Tensor, image_size: tuple[int, int], name: str) -> float:
-    """``2 ** k`` nearest to the feature map's size over the (padded) image's, the same from both
-    sides (as :class:`~torchvision.ops.MultiScaleRoIAlign` infers its scales)."""
-    scales = []
-    for f, s in zip(feature.shape[-2:], image_size):
-        scales.append(2.0 ** round(math.log2(float(f) / float(s))))
-    if scales[0] != scales[1]:
-        raise ValueError(f"feature map {name!r} must have one power-of-two scale against the image, instead got "
-                         f"{tuple(feature.shape[-2:])} for an image of {tuple(image_size)} (scales {scales})")
-    return scales[0]
+def _level_scale(feature: Tensor, image_height: int) -> float:
+    """``2 ** k`` nearest to the level's height over the largest image's (torchvision's
+    ``MultiScaleRoIAlign`` infers its scales the same way, from the first side)."""
+    approx = float(feature.shape[-2]) / float(image_height)
+    return 2.0 ** float(torch.tensor(approx).log2().round())
+
+
+def _rois(boxes: list[Tensor]) -> Tensor:
+    """``(K, 5)`` rows ``(image index, x1, y1, x2, y2)`` in the boxes' own dtype (torchvision's
+    format; under autocast ``roi_align`` computes in float32 whatever the features' dtype)."""
+    ids = [torch.full_like(b[:, :1], float(i)) for i, b in enumerate(boxes)]
+    return torch.cat([torch.cat(ids, dim=0), torch.cat(boxes, dim=0)], dim=1)
 
 
 class AllLevelsRoIAlign(nn.Module):
@@ -41,16 +42,18 @@ class AllLevelsRoIAlign(nn.Module):
     A drop-in replacement for :class:`~torchvision.ops.MultiScaleRoIAlign` (same call, same
     output shape): it has ``featmap_names`` and ``output_size``, takes the feature dict, the per-image
     boxes and the images' sizes, and returns ``(K, C, S, S)`` for the ``K`` boxes of all images in
-    order. Each level's scale is inferred from its size against the largest image of the batch
-    (the padded batch's), as torchvision does; ``aligned=False`` as there. No parameters: the levels
-    must have the same channels (an FPN's).
+    order. It pools from the listed levels the dict holds (others are skipped, as there). As there, each level's scale is the power of two nearest to its height over the largest
+    height in ``image_shapes`` (the resized images before padding), and ``aligned=False``; unlike
+    there, the scales are inferred on every call, not cached from the first. Boxes keep their
+    dtype: the features and boxes must share it, or run under autocast (as ``roi_align`` needs). No
+    parameters: the levels must have the same channels (an FPN's).
 
     Args:
         featmap_names: the levels to pool from, keys of the feature dict (e.g. ``["0", "1", "2",
             "3"]`` for torchvision's FPN without its ``"pool"`` level).
         output_size: side ``S`` (int) or ``(S_h, S_w)`` of the pooled maps.
         sampling_ratio: bilinear samples per bin side (``roi_align``'s; ``<= 0``: adaptive).
-        fusion: ``"max"`` (PANet's choice) or ``"mean"`` over the levels.
+        fusion: ``"max"`` or ``"mean"`` over the levels (PANet fuses by max or sum).
 
     Shape:
         - ``x``: ``{name: (B, C, H_l, W_l)}``.
@@ -96,34 +99,45 @@ class AllLevelsRoIAlign(nn.Module):
         self.fusion = fusion
 
     def forward(self, x: dict[str, Tensor], boxes: list[Tensor], image_shapes: list[tuple[int, int]]) -> Tensor:
-        missing = [n for n in self.featmap_names if n not in x]
-        if missing:
-            raise ValueError(f"x must hold the levels {self.featmap_names}, instead got keys {sorted(x)} "
-                             f"(missing {missing})")
+        if len(image_shapes) == 0:
+            raise ValueError("image_shapes must hold one (height, width) per image, instead got an empty list")
         if len(boxes) != len(image_shapes):
             raise ValueError(f"boxes and image_shapes must have one entry per image, instead got {len(boxes)} "
                              f"and {len(image_shapes)}")
-        levels = [x[n] for n in self.featmap_names]
-        channels = levels[0].shape[1]
-        if any(f.shape[1] != channels for f in levels):
-            raise ValueError(f"the levels must have the same channels, instead got "
-                             f"{[int(f.shape[1]) for f in levels]} for {self.featmap_names}")
-        # The padded batch's size, as torchvision's MultiScaleRoIAlign takes it.
-        padded = (max(int(s[0]) for s in image_shapes), max(int(s[1]) for s in image_shapes)) if image_shapes \
-            else (int(levels[0].shape[-2]), int(levels[0].shape[-1]))
-        rois = torch.cat(
-            [torch.cat([torch.full_like(b[:, :1], float(i)), b], dim=1) for i, b in enumerate(boxes)], dim=0
-        ) if boxes else levels[0].new_zeros((0, 5))
-        rois = rois.to(dtype=levels[0].dtype)
-        pooled = [
-            roi_align(f, rois, self.output_size, spatial_scale=_level_scale(f, padded, n),
-                      sampling_ratio=self.sampling_ratio, aligned=False)
-            for n, f in zip(self.featmap_names, levels)
-        ]
-        stacked = torch.stack(pooled, dim=0)
-        if self.fusion == "max":
-            return stacked.amax(dim=0)
-        return stacked.mean(dim=0)
+        # The largest (unpadded) image, as torchvision's MultiScaleRoIAlign takes it.
+        height = 0
+        for shape in image_shapes:
+            height = max(height, shape[0])
+        rois = _rois(boxes)
+        fused: Optional[Tensor] = None
+        channels = -1
+        used = 0
+        for name in self.featmap_names:
+            # The listed levels that x holds, as MultiScaleRoIAlign filters them (torchvision's
+            # MobileNetV3-FPN lists "0"-"3" and returns "0", "1" and "pool").
+            if name not in x:
+                continue
+            used += 1
+            feature = x[name]
+            if channels >= 0 and feature.shape[1] != channels:
+                raise ValueError(f"the levels must have the same channels, instead got {feature.shape[1]} for "
+                                 f"level '{name}' and {channels} for the ones before it")
+            channels = feature.shape[1]
+            pooled = roi_align(feature, rois, self.output_size, spatial_scale=_level_scale(feature, height),
+                               sampling_ratio=self.sampling_ratio, aligned=False)
+            # A running max / sum: one level's pooled maps held at a time, not all of them.
+            if fused is None:
+                fused = pooled
+            elif self.fusion == "max":
+                fused = torch.maximum(fused, pooled)
+            else:
+                fused = fused + pooled
+        if fused is None:
+            raise ValueError(f"x must hold at least one of the levels {self.featmap_names}, instead got keys "
+                             f"{list(x.keys())}")
+        if self.fusion == "mean":
+            fused = fused / float(used)
+        return fused
 
     def extra_repr(self) -> str:
         return (f"featmap_names={self.featmap_names}, output_size={self.output_size}, "
