@@ -9,7 +9,12 @@ import torch
 
 from torchvision_pose.engine.config import TrainConfig
 from torchvision_pose.engine.feature_cache import FeatureCache, PoseBranchOnFeatures, cache_pose_features
-from torchvision_pose.models import posercnn_loss, posercnn_resnet18_fpn, set_trainable
+from torchvision_pose.models import (
+    posercnn_loss,
+    posercnn_mobilenet_v3_large_fpn,
+    posercnn_resnet18_fpn,
+    set_trainable,
+)
 from torchvision_pose.objects import ObjectSet
 from torchvision_pose.ops import AllLevelsRoIAlign, PoseCoder
 
@@ -71,6 +76,33 @@ def test_cached_features_give_the_live_features_pose_loss(pose_roi_output_size, 
             expected = _live_pose_loss(model, image, target)
             actual = branch([features], [cached_target])["loss_pose"]
             torch.testing.assert_close(actual, expected, rtol=tol, atol=1e-7)
+
+
+@pytest.mark.parametrize("all_levels", [False, True])
+def test_a_backbone_without_some_pooler_levels_caches_the_levels_it_has(all_levels):
+    # torchvision's MobileNetV3-FPN returns "0", "1" and "pool" while the poolers list "0"-"3"
+    # (they skip what is missing): the cache holds the two present levels, and the branch given
+    # the cache's level names computes the live loss.
+    torch.manual_seed(0)
+    objects = ObjectSet.from_points([torch.rand(100, 3) * 0.1, torch.rand(100, 3) * 0.08], names=["a", "b"],
+                                    num_points=32)
+    model = posercnn_mobilenet_v3_large_fpn(objects=objects, weights_backbone=None, min_size=64, max_size=96,
+                                            pose_gt_jitter=1,
+                                            pose_jitter_scale=0.0, pose_jitter_shift=0.0, non_local_channels=8,
+                                            pose_head_channels=16, pose_representation_size=32,
+                                            pose_roi_all_levels=all_levels)
+    model = set_trainable(model, "pose")
+    assert list(model.roi_heads.pose_roi_pool.featmap_names) == ["0", "1", "2", "3"]
+    items = _items()
+    cache = cache_pose_features(model, items, dtype=torch.float32)
+    assert cache.level_names == ["0", "1"]
+    branch = PoseBranchOnFeatures(model, level_names=cache.level_names)
+    for i, (image, target) in enumerate(items):
+        features, cached_target = cache[i]
+        actual = branch([features], [cached_target])["loss_pose"]
+        torch.testing.assert_close(actual, _live_pose_loss(model, image, target), rtol=1e-5, atol=1e-7)
+    with pytest.raises(ValueError, match=r"cached features have 2 levels, instead of the 4 this branch was given"):
+        PoseBranchOnFeatures(model)([cache[0][0]], [cache[0][1]])
 
 
 def test_cache_holds_resized_targets_and_level_shapes():

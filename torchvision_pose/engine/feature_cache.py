@@ -44,7 +44,7 @@ from torch.utils.data import Dataset
 from torchvision_pose.engine.data import seeded
 from torchvision_pose.objects import ObjectSet  # noqa: F401  (the doctest's namespace)
 
-__all__ = ["FeatureCache", "PoseBranchOnFeatures", "cache_pose_features", "POSE_TARGET_KEYS"]
+__all__ = ["FeatureCache", "PoseBranchOnFeatures", "cache_pose_features", "check_pose_gt_jitter", "POSE_TARGET_KEYS"]
 
 #: Target keys the pose loss reads; the cache keeps only these (plus its own two).
 POSE_TARGET_KEYS = ("boxes", "labels", "rotations", "translations", "intrinsics")
@@ -131,6 +131,8 @@ def cache_pose_features(model: nn.Module, dataset: Any, *, copies: int = 1, seed
                 features = model.backbone(images.tensors)
                 if isinstance(features, Tensor):
                     features = OrderedDict([("0", features)])
+                if not items:
+                    names = _present_levels(names, features)
                 levels = [features[name][0] for name in names]
                 channels = levels[0].shape[0]
                 flat = torch.cat([lv.reshape(-1) for lv in levels]).to("cpu", dtype)
@@ -146,6 +148,25 @@ def cache_pose_features(model: nn.Module, dataset: Any, *, copies: int = 1, seed
     return FeatureCache(items, names, channels)
 
 
+def _present_levels(names: Sequence[str], features: Mapping[str, Tensor]) -> list[str]:
+    """The pooler's levels that the backbone returns, as the pooler reads them (torchvision's
+    MobileNetV3-FPN lists ``"0"``-``"3"`` and returns ``"0"``, ``"1"`` and ``"pool"``)."""
+    present = [n for n in names if n in features]
+    if not present:
+        raise ValueError(f"the backbone returns none of the pose pooler's levels {list(names)}, instead it returns "
+                         f"{list(features)}")
+    return present
+
+
+def check_pose_gt_jitter(model: nn.Module) -> None:
+    """Raise unless ``model``'s pose branch draws jittered ground-truth RoIs, the only RoIs a
+    :class:`PoseBranchOnFeatures` has (call it before the minutes of :func:`cache_pose_features`)."""
+    jitter = int(getattr(model.roi_heads, "pose_gt_jitter", 0))
+    if jitter < 1:
+        raise ValueError(f"training on cached features uses jittered ground-truth boxes only: pose_gt_jitter "
+                         f"must be >= 1, instead got {jitter}")
+
+
 class PoseBranchOnFeatures(nn.Module):
     """The pose branch of a model, run on cached features: ``forward(features, targets)`` -> ``{"loss_pose"}``.
 
@@ -156,25 +177,24 @@ class PoseBranchOnFeatures(nn.Module):
 
     Args:
         model: a :class:`~torchvision_pose.models.PoseRCNN` whose ``roi_heads.pose_gt_jitter`` is at least 1.
+        level_names: the cached levels, in order (:attr:`FeatureCache.level_names`; default the pose
+            pooler's ``featmap_names``, which is what the cache holds when the backbone returns them all).
     """
 
-    def __init__(self, model: nn.Module) -> None:
+    def __init__(self, model: nn.Module, level_names: Sequence[str] | None = None) -> None:
         super().__init__()
         pooler = _pose_pooler(model)
-        jitter = int(getattr(model.roi_heads, "pose_gt_jitter", 0))
-        if jitter < 1:
-            raise ValueError(f"training on cached features uses jittered ground-truth boxes only: pose_gt_jitter "
-                             f"must be >= 1, instead got {jitter}")
+        check_pose_gt_jitter(model)
         self.roi_heads = model.roi_heads
-        self.level_names = list(pooler.featmap_names)
+        self.level_names = list(pooler.featmap_names if level_names is None else level_names)
 
     def _levels(self, features: Sequence[Tensor], targets: Sequence[Mapping[str, Tensor]]) -> dict[str, Tensor]:
         per_image: list[list[Tensor]] = []
         for flat, t in zip(features, targets):
             shapes = t["feature_shapes"].tolist()
             if len(shapes) != len(self.level_names):
-                raise ValueError(f"cached features have {len(shapes)} levels, the pose pooler reads "
-                                 f"{len(self.level_names)} ({self.level_names})")
+                raise ValueError(f"cached features have {len(shapes)} levels, instead of the {len(self.level_names)} "
+                                 f"this branch was given ({self.level_names}; pass the cache's level_names)")
             sizes = [h * w for h, w in shapes]
             channels = flat.numel() // sum(sizes)
             if channels * sum(sizes) != flat.numel():

@@ -283,11 +283,16 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
     train_model: torch.nn.Module = model
     train_set = data.train
     if cfg.feature_cache:
-        from torchvision_pose.engine.feature_cache import PoseBranchOnFeatures, cache_pose_features
+        from torchvision_pose.engine.feature_cache import (
+            PoseBranchOnFeatures,
+            cache_pose_features,
+            check_pose_gt_jitter,
+        )
 
-        train_model = PoseBranchOnFeatures(model)
+        check_pose_gt_jitter(model)
         train_set = cache_pose_features(model, data.train, copies=cfg.feature_cache, seed=cfg.seed,
                                         device=dist.device, progress=dist.is_main)
+        train_model = PoseBranchOnFeatures(model, level_names=train_set.level_names)
         _say(dist, f"feature cache: {len(train_set)} items ({cfg.feature_cache} per image), "
                    f"{train_set.nbytes / 2**20:.0f} MiB")
     _seed_everything(cfg.seed + 1000 * dist.rank + 1)
