@@ -29,7 +29,7 @@ Variants, trained with the same data, seed and budget, evaluated with ``PoseEval
    levels and fused by the per-position max (``pose_roi_all_levels=True``, a parameter-free form
    of PANet's adaptive feature pooling) instead of the one level its size picks (the finest, for
    every object of the CPU budgets' 256x192 images): whether the coarser levels' features carry
-   the rotation the finest one lacks.
+   the rotation the finest one lacks; run with every seed, paired with ``roi_nl_7x7``.
 
 The schedule of a budget (``BUDGETS``) is staged as the demo's: detector and pose head jointly,
 then the pose head alone on many jittered ground-truth RoIs (``docs/training.md``). Each run lives
@@ -119,7 +119,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
 }
 #: Variants run with every seed (the comparison the targets ask a spread for); the others run
 #: with the first seed only.
-SEEDED_VARIANTS = ("direct", "roi", "roi_nl", "roi_nl_scaled", "roi_nl_7x7")
+SEEDED_VARIANTS = ("direct", "roi", "roi_nl", "roi_nl_scaled", "roi_nl_7x7", "roi_nl_7x7_all")
 #: Run order within a seed: the comparison first.
 ORDER = ("roi_nl", "roi", "direct", "roi_nl_sym", "roi_nl_6d", "roi_nl_scaled", "roi_nl_wide", "roi_nl_7x7",
          "roi_nl_7x7_all")
