@@ -303,7 +303,8 @@ class PoseRCNN(FasterRCNN):
             (:class:`~torchvision_pose.ops.AllLevelsRoIAlign`, PANet's adaptive feature pooling)
             instead of one level chosen by the box's size (torchvision's ``MultiScaleRoIAlign``).
             On small images the size rule puts every object on the finest level; this lets the
-            head see the coarser levels too. Costs one ``roi_align`` per level.
+            head see the coarser levels too. Costs one ``roi_align`` per level. On the tabletop
+            benchmark (objects 14-65 px) it was worse than the default (``docs/training.md``).
         rotation_repr: ``"quat"`` (default) or ``"6d"``.
         pose_parameterization: ``"roi"`` (default: codes in the RoI's virtual camera, the paper's
             normalization) or ``"direct"`` (egocentric rotation, image-plane offset and log depth,

@@ -6,8 +6,9 @@ torchvision's :class:`~torchvision.ops.MultiScaleRoIAlign` reads each box from o
 by the box's size (Lin et al., FPN, Eq. 1): a box under 112 px (the square root of its area) reads
 the finest level, whose features come from the shallowest backbone stage plus the top-down path.
 Pooling the box from all levels and keeping the per-position maximum lets the head see the
-coarser levels' larger receptive fields too, at the cost of one ``roi_align`` per level (small
-against the head that follows)."""
+coarser levels' larger receptive fields too, at the cost of one ``roi_align`` per level. (On
+``benchmarks/accuracy.py``'s tabletop suite, whose objects all read the finest level, it made the
+pose worse: ``benchmarks/README.md``, "Pooling every FPN level".)"""
 
 from __future__ import annotations
 
