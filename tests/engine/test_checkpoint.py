@@ -138,39 +138,25 @@ def test_check_compatible_says_what_differs():
         check_compatible(ckpt, objects=_objects(scale=0.2))
 
 
-def test_checkpoint_from_before_pose_parameterization_reads_as_roi():
-    # Checkpoints written before the option existed were built with the RoI camera's codes.
+@pytest.mark.parametrize(
+    ("name", "same", "other", "message"),
+    [
+        # built with the RoI camera's codes
+        ("pose_parameterization", ("roi",), "direct", "pose_parameterization='roi' instead of 'direct'"),
+        ("non_local_scale", (False,), True, "non_local_scale=False instead of True"),
+        ("pose_roi_output_size", (14, None), 7, "pose_roi_output_size=14 instead of 7"),
+        # the same weights, another function of them: not to be mixed up silently
+        ("pose_roi_all_levels", (False,), True, "pose_roi_all_levels=False instead of True"),
+    ],
+)
+def test_checkpoint_from_before_an_added_argument_reads_as_its_old_value(name, same, other, message):
+    # Checkpoints written before the option existed were built with the value it has by default.
     ckpt = _ckpt(rotation="quat")
-    assert "pose_parameterization" not in ckpt["builder_kwargs"]
-    check_compatible(ckpt, builder_kwargs={**ckpt["builder_kwargs"], "pose_parameterization": "roi"})
-    with pytest.raises(IncompatibleCheckpointError, match="pose_parameterization='roi' instead of 'direct'"):
-        check_compatible(ckpt, builder_kwargs={**ckpt["builder_kwargs"], "pose_parameterization": "direct"})
-
-
-def test_checkpoint_from_before_non_local_scale_reads_as_unscaled():
-    ckpt = _ckpt(rotation="quat")
-    assert "non_local_scale" not in ckpt["builder_kwargs"]
-    check_compatible(ckpt, builder_kwargs={**ckpt["builder_kwargs"], "non_local_scale": False})
-    with pytest.raises(IncompatibleCheckpointError, match="non_local_scale=False instead of True"):
-        check_compatible(ckpt, builder_kwargs={**ckpt["builder_kwargs"], "non_local_scale": True})
-
-
-def test_checkpoint_from_before_pose_roi_output_size_reads_as_14():
-    ckpt = _ckpt(rotation="quat")
-    assert "pose_roi_output_size" not in ckpt["builder_kwargs"]
-    for same in (14, None):
-        check_compatible(ckpt, builder_kwargs={**ckpt["builder_kwargs"], "pose_roi_output_size": same})
-    with pytest.raises(IncompatibleCheckpointError, match="pose_roi_output_size=14 instead of 7"):
-        check_compatible(ckpt, builder_kwargs={**ckpt["builder_kwargs"], "pose_roi_output_size": 7})
-
-
-def test_checkpoint_from_before_pose_roi_all_levels_reads_as_one_level():
-    ckpt = _ckpt(rotation="quat")
-    assert "pose_roi_all_levels" not in ckpt["builder_kwargs"]
-    check_compatible(ckpt, builder_kwargs={**ckpt["builder_kwargs"], "pose_roi_all_levels": False})
-    # the same weights, another function of them: not to be mixed up silently
-    with pytest.raises(IncompatibleCheckpointError, match="pose_roi_all_levels=False instead of True"):
-        check_compatible(ckpt, builder_kwargs={**ckpt["builder_kwargs"], "pose_roi_all_levels": True})
+    assert name not in ckpt["builder_kwargs"]
+    for value in same:
+        check_compatible(ckpt, builder_kwargs={**ckpt["builder_kwargs"], name: value})
+    with pytest.raises(IncompatibleCheckpointError, match=message):
+        check_compatible(ckpt, builder_kwargs={**ckpt["builder_kwargs"], name: other})
 
 
 def test_an_added_argument_given_as_its_default_matches_it_left_unset():
