@@ -414,7 +414,8 @@ class TestAddPoseHead:
         all_levels = add_pose_head(detector, objects, pose_head_channels=32, pose_representation_size=64,
                                    pose_roi_all_levels=True)
         pool = all_levels.roi_heads.pose_roi_pool
-        assert isinstance(pool, AllLevelsRoIAlign) and pool.featmap_names == detector.roi_heads.box_roi_pool.featmap_names
+        assert isinstance(pool, AllLevelsRoIAlign)
+        assert pool.featmap_names == detector.roi_heads.box_roi_pool.featmap_names
         with torch.no_grad():
             assert torch.equal(all_levels(img, intrinsics=camera())[0]["boxes"], expected["boxes"])
 

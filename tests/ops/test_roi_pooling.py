@@ -82,7 +82,8 @@ class TestAllLevelsRoIAlign:
         torch.manual_seed(0)
         h, w = max(s[0] for s in shapes), max(s[1] for s in shapes)
         x = {"0": torch.rand(len(shapes), 4, (h + 3) // 4, (w + 3) // 4)}
-        all_boxes = [torch.tensor([[4.0, 4.0, 40.0, 30.0], [10.0, 12.0, 90.0, 60.0]]), torch.tensor([[0.0, 0.0, 8.0, 6.0]])]
+        all_boxes = [torch.tensor([[4.0, 4.0, 40.0, 30.0], [10.0, 12.0, 90.0, 60.0]]),
+                     torch.tensor([[0.0, 0.0, 8.0, 6.0]])]
         boxes = all_boxes[:len(shapes)]
         expected = MultiScaleRoIAlign(["0"], 7, 2)(x, boxes, shapes)
         torch.testing.assert_close(AllLevelsRoIAlign(["0"], 7, 2)(x, boxes, shapes), expected, rtol=0, atol=0)

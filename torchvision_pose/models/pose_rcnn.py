@@ -300,8 +300,9 @@ class PoseRCNN(FasterRCNN):
             non-local block's affinity is 49x49 instead of 196x196; :class:`PoseHead`).
         pose_roi_all_levels: the default pose RoI pooler reads every RoI from all of the box
             pooler's levels and keeps the per-position maximum
-            (:class:`~torchvision_pose.ops.AllLevelsRoIAlign`, PANet's adaptive feature pooling)
-            instead of one level chosen by the box's size (torchvision's ``MultiScaleRoIAlign``).
+            (:class:`~torchvision_pose.ops.AllLevelsRoIAlign`, a parameter-free form of PANet's
+            adaptive feature pooling) instead of one level chosen by the box's size
+            (torchvision's ``MultiScaleRoIAlign``).
             On small images the size rule puts every object on the finest level; this lets the
             head see the coarser levels too. Costs one ``roi_align`` per level. On the tabletop
             benchmark (objects 14-65 px) it was worse than the default (``docs/training.md``).

@@ -43,9 +43,10 @@ class AllLevelsRoIAlign(nn.Module):
     A drop-in replacement for :class:`~torchvision.ops.MultiScaleRoIAlign` (same call, same
     output shape): it has ``featmap_names`` and ``output_size``, takes the feature dict, the per-image
     boxes and the images' sizes, and returns ``(K, C, S, S)`` for the ``K`` boxes of all images in
-    order. It pools from the listed levels the dict holds (others are skipped, as there). As there, each level's scale is the power of two nearest to its height over the largest
-    height in ``image_shapes`` (the resized images before padding), and ``aligned=False``; unlike
-    there, the scales are inferred on every call, not cached from the first. Boxes keep their
+    order. It pools from the listed levels the dict holds (others are skipped, as there). As
+    there, each level's scale is the power of two nearest to its height over the largest height in
+    ``image_shapes`` (the resized images before padding), and ``aligned=False``; unlike there, the
+    scales are inferred on every call, not cached from the first. Boxes keep their
     dtype: the features and boxes must share it, or run under autocast (as ``roi_align`` needs). No
     parameters: the levels must have the same channels (an FPN's).
 
