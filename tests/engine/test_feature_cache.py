@@ -8,7 +8,12 @@ import pytest
 import torch
 
 from torchvision_pose.engine.config import TrainConfig
-from torchvision_pose.engine.feature_cache import FeatureCache, PoseBranchOnFeatures, cache_pose_features
+from torchvision_pose.engine.feature_cache import (
+    FeatureCache,
+    PoseBranchOnFeatures,
+    cache_pose_features,
+    check_pose_gt_jitter,
+)
 from torchvision_pose.models import (
     posercnn_loss,
     posercnn_mobilenet_v3_large_fpn,
@@ -172,6 +177,9 @@ def test_bad_inputs_are_named():
         cache_pose_features(model, [(image, target)])
     with pytest.raises(ValueError, match="pose_gt_jitter must be >= 1, instead got 0"):
         PoseBranchOnFeatures(_model(pose_gt_jitter=0))
+    with pytest.raises(ValueError, match="pose_gt_jitter must be >= 1, instead got 0"):
+        check_pose_gt_jitter(_model(pose_gt_jitter=0))
+    check_pose_gt_jitter(_model(pose_gt_jitter=1))
     with pytest.raises(ValueError, match="roi_heads.pose_roi_pool"):
         cache_pose_features(torch.nn.Linear(2, 2), _items())
     with pytest.raises(ValueError, match="feature_cache needs trainable='pose'.*trainable='all'"):
