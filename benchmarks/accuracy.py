@@ -492,6 +492,10 @@ def _finite(v: Any) -> Any:
     return float(v) if isinstance(v, (int, float)) and math.isfinite(v) else None
 
 
+class SettingsChanged(ValueError):
+    """A finished run's recorded settings are not the ones its budget gives now (refused, not reported)."""
+
+
 def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device: str,
             code: dict[str, Any]) -> dict[str, Any]:
     """Train (or resume) one variant, evaluate it and its box-only floors; writes and returns ``result.json``.
@@ -509,8 +513,9 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
             if "settings" in result else []
         if changed:
             # The budget or a recipe changed since this run was trained: its numbers are not this budget's.
-            raise ValueError(f"{result_path}: this run was trained with other settings than budget {budget!r} gives "
-                             f"now ({', '.join(changed)} differ); delete {run_dir} to train it again, or restore them")
+            raise SettingsChanged(f"{result_path}: this run was trained with other settings than budget {budget!r} "
+                                  f"gives now ({', '.join(changed)} differ); delete {run_dir} to train it again, or "
+                                  "restore them")
         if IMPORTED in result:  # no checkpoints to add a diagnostic from (import_runs refused those without)
             return result
         missing_fit, missing_gt = TRAIN_FIT not in result["metrics"], GT_SYM not in result["metrics"]
@@ -1128,7 +1133,10 @@ def main(argv: list[str] | None = None) -> int:
                   flush=True)
             break
         if done:
-            run_one(args.suite, args.budget, seed, variant, args.work, args.device, code)  # adds a missing diagnostic
+            try:
+                run_one(args.suite, args.budget, seed, variant, args.work, args.device, code)  # adds a missing diagnostic
+            except SettingsChanged as exc:
+                parser.error(str(exc))
             continue
         print(f"accuracy: {args.suite}/{args.budget} seed {seed} {variant}", flush=True)
         run_one(args.suite, args.budget, seed, variant, args.work, args.device, code)

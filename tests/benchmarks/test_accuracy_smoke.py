@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "benchmarks" / "accuracy.py"
@@ -26,11 +27,35 @@ def _load_module():
     return module
 
 
+def _argv(tmp, *extra, budget="smoke", variants=("direct", "roi_nl")):
+    return ["--budget", budget, "--variants", *variants, "--seeds", "0",
+            "--work", str(tmp / "work"), "--output", str(tmp / "out"), *extra]
+
+
 def _run(tmp, *extra):
-    cmd = [sys.executable, str(SCRIPT), "--budget", "smoke", "--variants", "direct", "roi_nl", "--seeds", "0",
-           "--work", str(tmp / "work"), "--output", str(tmp / "out"), *extra]
+    """The script as a user runs it, in a new interpreter."""
     # The timeout only guards against a hang: the smoke run takes well under a minute.
-    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    return subprocess.run([sys.executable, str(SCRIPT), *_argv(tmp, *extra)], cwd=ROOT, capture_output=True,
+                          text=True, timeout=900)
+
+
+@pytest.fixture
+def run_main(capsys):
+    """``main(argv)`` of the script in this process, returned as a ``CompletedProcess``: the code the command
+    line runs, without a new interpreter's imports (about 9 s a call on 2 cores)."""
+
+    def call(argv):
+        capsys.readouterr()
+        try:
+            code = _load_module().main(argv)
+        except SystemExit as exc:  # argparse's refusals
+            code = exc.code
+        finally:
+            torch.set_flush_denormal(False)  # main floors subnormals for the whole process, as tvpose does
+        out, err = capsys.readouterr()
+        return subprocess.CompletedProcess(argv, code, out, err)
+
+    return call
 
 
 @pytest.fixture(scope="module")
@@ -86,9 +111,9 @@ def test_smoke_run_writes_every_number(smoke):
 
 
 @pytest.mark.slow
-def test_second_invocation_resumes(smoke):
+def test_second_invocation_resumes(smoke, run_main):
     tmp, doc, _ = smoke
-    proc = _run(tmp)
+    proc = run_main(_argv(tmp))
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "seed 0 roi_nl" not in proc.stdout and "seed 0 direct" not in proc.stdout  # nothing retrained
     again = json.loads((tmp / "out" / "accuracy_smoke.json").read_text())
@@ -103,7 +128,7 @@ def test_second_invocation_resumes(smoke):
         for key in ("gt_median_rotation_error_sym_deg", "gt_per_object", "median_rotation_error_sym_deg"):
             old[part].pop(key)
     result.write_text(json.dumps(old))
-    proc = _run(tmp)
+    proc = run_main(_argv(tmp))
     assert proc.returncode == 0 and "seed 0 direct" not in proc.stdout, proc.stderr[-3000:]
     back = json.loads(result.read_text())
     assert [f["metrics"] for f in back["filled_in"]] == [[  # what was added, and nothing the run had is redone
@@ -122,7 +147,7 @@ def test_second_invocation_resumes(smoke):
     for part in ("metrics", "box_only", "box_only_zero"):
         old[part] = {k: v for k, v in full[part].items() if k != "gt_by_box_size"}
     result.write_text(json.dumps(old))
-    proc = _run(tmp)
+    proc = run_main(_argv(tmp))
     assert proc.returncode == 0 and "seed 0 direct" not in proc.stdout, proc.stderr[-3000:]
     back = json.loads(result.read_text())
     assert back["filled_in"][-1]["metrics"] == ["gt_by_box_size"]
@@ -135,7 +160,7 @@ def test_second_invocation_resumes(smoke):
 
 
 @pytest.mark.slow
-def test_a_run_of_other_settings_is_refused_not_mixed_in(smoke):
+def test_a_run_of_other_settings_is_refused_not_mixed_in(smoke, run_main):
     # Each result.json records its code state and the settings it was trained with; a budget
     # edited since must not report the old run's numbers under the new settings.
     tmp, doc, _ = smoke
@@ -149,20 +174,20 @@ def test_a_run_of_other_settings_is_refused_not_mixed_in(smoke):
         edited["settings"]["stages"][0]["iterations"] += 1
         edited["settings"]["data"]["train_images"] += 1
         result.write_text(json.dumps(edited))
-        proc = _run(tmp)
-        assert proc.returncode != 0
+        proc = run_main(_argv(tmp))
+        assert proc.returncode == 2  # refused by name, not a traceback
         assert ("this run was trained with other settings than budget 'smoke' gives now (data train_images, "
                 "iterations differ)") in proc.stderr
         # An option TrainConfig gained since the run (absent from its record) counts as its default.
         edited = json.loads(saved)
         edited["settings"]["stages"][0].pop("amp_dtype")
         result.write_text(json.dumps(edited))
-        assert _run(tmp).returncode == 0
+        assert run_main(_argv(tmp)).returncode == 0
         # A run from before any of this was recorded resumes, and the report says its commit is unknown.
         legacy = json.loads(saved)
         legacy.pop("settings"), legacy.pop("code")
         result.write_text(json.dumps(legacy))
-        proc = _run(tmp)
+        proc = run_main(_argv(tmp))
         assert proc.returncode == 0, proc.stderr[-2000:]
         md = (tmp / "out" / "accuracy_smoke.md").read_text()
         assert "an unrecorded commit (run from before commits were recorded) (1 run)" in md
@@ -171,11 +196,11 @@ def test_a_run_of_other_settings_is_refused_not_mixed_in(smoke):
 
 
 @pytest.mark.slow
-def test_runs_from_an_earlier_report_are_reported_without_training_them(smoke, tmp_path):
+def test_runs_from_an_earlier_report_are_reported_without_training_them(smoke, tmp_path, run_main):
     _, doc, _ = smoke
     report = tmp_path / "earlier.json"  # the first report (the module's other tests rewrite its file)
     report.write_text(json.dumps(doc))
-    proc = _run(tmp_path, "--runs-from", str(report))  # an empty work folder: only the report has the runs
+    proc = run_main(_argv(tmp_path, "--runs-from", str(report)))  # an empty work folder: only the report has them
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "tabletop/smoke seed 0" not in proc.stdout  # nothing trained
     assert not (tmp_path / "work" / "tabletop" / "smoke" / "data_seed0").exists()  # nor any data drawn
@@ -186,7 +211,7 @@ def test_runs_from_an_earlier_report_are_reported_without_training_them(smoke, t
     md = (tmp_path / "out" / "accuracy_smoke.md").read_text()
     assert f"not trained by this invocation: seed 0 roi_nl (`{report}`), seed 0 direct (`{report}`)." in md
     # The work folder's own run is kept; a run outside the plan is not taken.
-    proc = _run(tmp_path, "--runs-from", str(report), "--variants", "roi_nl")
+    proc = run_main(_argv(tmp_path, "--runs-from", str(report), "--variants", "roi_nl"))
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "seed 0 roi_nl: the work folder has it already, kept" in proc.stdout
     assert "seed 0 direct: not in this plan, not taken" in proc.stdout
@@ -195,7 +220,7 @@ def test_runs_from_an_earlier_report_are_reported_without_training_them(smoke, t
     direct = next(r for r in older["runs"] if r["variant"] == "direct")
     direct["metrics"].pop("gt_by_box_size")
     report.write_text(json.dumps(older))
-    proc = _run(tmp_path / "older", "--runs-from", str(report))
+    proc = run_main(_argv(tmp_path / "older", "--runs-from", str(report)))
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "tabletop/smoke seed 0" not in proc.stdout
     by_size = json.loads((tmp_path / "older" / "out" / "accuracy_smoke.json").read_text())["by_box_size"]
@@ -203,18 +228,18 @@ def test_runs_from_an_earlier_report_are_reported_without_training_them(smoke, t
 
 
 @pytest.mark.slow
-def test_runs_from_a_file_of_other_settings_is_refused(smoke, tmp_path):
+def test_runs_from_a_file_of_other_settings_is_refused(smoke, tmp_path, run_main):
     _, doc, _ = smoke
     other = tmp_path / "other.json"
     other.write_text(json.dumps({**doc, "budget": "cpu"}))
-    proc = _run(tmp_path, "--runs-from", str(other))
+    proc = run_main(_argv(tmp_path, "--runs-from", str(other)))
     assert proc.returncode == 2 and f"--runs-from {other}: its budget is 'cpu', expected 'smoke'" in proc.stderr
     # A run whose recorded settings are not the budget's now is refused as a resumed one is, and
     # none of the file's runs is written.
     edited = json.loads(json.dumps(doc))
     edited["runs"][1]["settings"]["data"]["train_images"] += 1
     other.write_text(json.dumps(edited))
-    proc = _run(tmp_path, "--runs-from", str(other))
+    proc = run_main(_argv(tmp_path, "--runs-from", str(other)))
     assert proc.returncode == 2
     assert (f"--runs-from {other}: seed 0 direct was trained with other settings than budget 'smoke' gives now "
             "(data train_images differ)") in proc.stderr
@@ -224,7 +249,7 @@ def test_runs_from_a_file_of_other_settings_is_refused(smoke, tmp_path):
     unfinished.mkdir(parents=True)
     (unfinished / "checkpoint.pt").write_bytes(b"")
     other.write_text(json.dumps(doc))
-    proc = _run(tmp_path / "fresh", "--runs-from", str(other))
+    proc = run_main(_argv(tmp_path / "fresh", "--runs-from", str(other)))
     assert proc.returncode == 2 and "seed 0 direct has an unfinished run in" in proc.stderr
     shutil.rmtree(unfinished.parent)
     # A run from before the diagnostics cannot get them without its checkpoints, nor one without
@@ -232,18 +257,18 @@ def test_runs_from_a_file_of_other_settings_is_refused(smoke, tmp_path):
     old = json.loads(json.dumps(doc))
     old["runs"][1]["metrics"].pop("train_gt_median_rotation_error_deg")
     other.write_text(json.dumps(old))
-    proc = _run(tmp_path / "fresh", "--runs-from", str(other))
+    proc = run_main(_argv(tmp_path / "fresh", "--runs-from", str(other)))
     assert proc.returncode == 2
     assert "seed 0 direct lacks train_gt_median_rotation_error_deg" in proc.stderr
     assert not (tmp_path / "fresh" / "work" / "tabletop" / "smoke" / "seed0" / "roi_nl").exists()
     old["runs"][1]["metrics"] = doc["runs"][1]["metrics"]
     old["runs"][1].pop("settings")
     other.write_text(json.dumps(old))
-    proc = _run(tmp_path / "fresh", "--runs-from", str(other))
+    proc = run_main(_argv(tmp_path / "fresh", "--runs-from", str(other)))
     assert proc.returncode == 2 and "seed 0 direct records no settings" in proc.stderr
     # The same run in two files: which to report is not guessed.
     other.write_text(json.dumps(doc))
-    proc = _run(tmp_path / "fresh", "--runs-from", str(other), str(other))
+    proc = run_main(_argv(tmp_path / "fresh", "--runs-from", str(other), str(other)))
     assert proc.returncode == 2 and f"seed 0 roi_nl is in {other} and in {other}; give one of them" in proc.stderr
 
 
@@ -390,15 +415,11 @@ def test_a_variant_adds_its_model_kwargs_to_the_budgets(tmp_path):
 
 
 @pytest.mark.slow
-def test_shared_detector_budget_trains_one_detector_and_pose_branches_on_cached_features(tmp_path):
+def test_shared_detector_budget_trains_one_detector_and_pose_branches_on_cached_features(tmp_path, run_main):
     # smoke-long has cpu-long's schedule: one detector per seed, then each variant's pose branch
     # from its detector weights on cached features, evaluated every 2 steps.
-    cmd = [sys.executable, str(SCRIPT), "--budget", "smoke-long", "--variants", "roi", "roi_nl", "--seeds", "0",
-           "--work", str(tmp_path / "work"), "--output", str(tmp_path / "out")]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    proc = run_main(_argv(tmp_path, budget="smoke-long", variants=("roi", "roi_nl")))
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    import torch
-
     from torchvision_pose.engine.checkpoint import load_checkpoint
 
     seed_dir = tmp_path / "work" / "tabletop" / "smoke-long" / "seed0"
@@ -421,9 +442,7 @@ def test_shared_detector_budget_trains_one_detector_and_pose_branches_on_cached_
 
     # A detector_continues budget starts its shared detector from smoke-long's, on smoke-long's
     # data, and counts that detector's iterations in the training time.
-    cmd = [sys.executable, str(SCRIPT), "--budget", "smoke-long-continued", "--variants", "roi", "--seeds", "0",
-           "--work", str(tmp_path / "work"), "--output", str(tmp_path / "out")]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    proc = run_main(_argv(tmp_path, budget="smoke-long-continued", variants=("roi",)))
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     cont_dir = tmp_path / "work" / "tabletop" / "smoke-long-continued"
     assert not (cont_dir / "data_seed0").exists()
@@ -440,9 +459,7 @@ def test_shared_detector_budget_trains_one_detector_and_pose_branches_on_cached_
 
     # A continues_runs budget trains each variant's finished smoke-long run further, from its last
     # checkpoint on its data, with the whole model trainable, and counts the continued stages too.
-    cmd = [sys.executable, str(SCRIPT), "--budget", "smoke-long-finetune", "--variants", "roi", "--seeds", "0",
-           "--work", str(tmp_path / "work"), "--output", str(tmp_path / "out")]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    proc = run_main(_argv(tmp_path, budget="smoke-long-finetune", variants=("roi",)))
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     ft_dir = tmp_path / "work" / "tabletop" / "smoke-long-finetune" / "seed0"
     assert sorted(p.name for p in ft_dir.iterdir()) == ["roi"]
