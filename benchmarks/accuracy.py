@@ -1132,9 +1132,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"accuracy: stopping after {elapsed:.0f} min (--stop-after-minutes); run again to continue",
                   flush=True)
             break
-        if done:
+        if done:  # run_one adds a diagnostic the run lacks
             try:
-                run_one(args.suite, args.budget, seed, variant, args.work, args.device, code)  # adds a missing diagnostic
+                run_one(args.suite, args.budget, seed, variant, args.work, args.device, code)
             except SettingsChanged as exc:
                 parser.error(str(exc))
             continue
