@@ -180,7 +180,11 @@ def make_settings(args: argparse.Namespace) -> dict[str, Any]:
             "box_score_thresh": 0.0,
             "min_size": height,
             "max_size": width,
-            "other": "torchvision defaults (rpn, box sampler, nms 0.5); 5 trainable backbone stages, BatchNorm2d",
+            # --quick: fewer proposals, so the box head's 1,000 RoIs a call do not make most of the smoke run
+            "kwargs": {"rpn_pre_nms_top_n_test": 200, "rpn_post_nms_top_n_test": 100, "rpn_pre_nms_top_n_train": 200,
+                       "rpn_post_nms_top_n_train": 100, "box_batch_size_per_image": 64} if quick else {},
+            "other": "torchvision defaults (rpn, box sampler, nms 0.5) but for kwargs; 5 trainable backbone stages, "
+                     "BatchNorm2d",
         },
     }
 
@@ -257,6 +261,7 @@ def build_detector(backbone: str, objects: ObjectSet, settings: dict[str, Any]) 
         "box_detections_per_img": settings["detections_per_img"],
         "min_size": settings["detector"]["min_size"],
         "max_size": settings["detector"]["max_size"],
+        **settings["detector"]["kwargs"],
     }
     if backbone == "resnet50":
         return fasterrcnn_resnet50_fpn(weights=None, weights_backbone=None, **kwargs)
@@ -306,6 +311,7 @@ def builder_check(backbone: str, objects: ObjectSet, settings: dict[str, Any], m
         "min_size": settings["detector"]["min_size"],
         "max_size": settings["detector"]["max_size"],
         "pose_roi_output_size": settings.get("pose_roi_output_size", 14),
+        **settings["detector"]["kwargs"],
     }
     if backbone != "resnet18":
         kwargs["weights"] = None
@@ -1459,7 +1465,8 @@ def write_markdown(result: dict[str, Any], path: Path) -> None:
         f"Settings: {s['width']}x{s['height']} input, the transform at `min_size={s['detector']['min_size']}, "
         f"max_size={s['detector']['max_size']}` (no resize), {s['num_objects']} objects "
         f"({s['num_objects'] + 1} classes), `weights=None, weights_backbone=None`, `box_score_thresh=0.0`, "
-        f"`box_detections_per_img={s['detections_per_img']}` (and {s['few_detections_per_img']} in the "
+        + "".join(f"`{k}={v}`, " for k, v in s["detector"].get("kwargs", {}).items())  # --quick's; older files lack it
+        + f"`box_detections_per_img={s['detections_per_img']}` (and {s['few_detections_per_img']} in the "
         f"few-detection row), training batch {s['train_batch']} with {s['objects_per_image']} objects per image, "
         f"SGD lr {s['lr']}, pose RoIs pooled {pooled}x{pooled} (`pose_roi_output_size`); median of "
         f"{', '.join(f'{b} {n}' for b, n in s['repeats'].items())} interleaved rounds after {s['warmup']} "
