@@ -2,10 +2,10 @@
 still exists: its shell syntax, the test paths, the accuracy budgets and suites, the speed flags.
 Its ``SMOKE=1 DEVICE=cpu`` mode runs the same scripts, whose smoke runs have their own tests."""
 
+import importlib.util
 import re
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -14,11 +14,16 @@ ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "benchmarks" / "gpu_check.sh"
 
 
-def _help(script):
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), "--help"], cwd=ROOT,
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    return proc.stdout
+def _help(script, capsys):
+    """The script's ``--help``, from its ``main`` in this process (a new interpreter's imports take ~9 s)."""
+    spec = importlib.util.spec_from_file_location(f"gpu_check_{Path(script).stem}", ROOT / "benchmarks" / script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        module.main(["--help"])
+    assert exc.value.code == 0
+    return capsys.readouterr().out
 
 
 @pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
@@ -27,13 +32,13 @@ def test_the_script_parses():
     assert proc.returncode == 0, proc.stderr
 
 
-def test_what_the_script_calls_exists():
+def test_what_the_script_calls_exists(capsys):
     text = SCRIPT.read_text()
     paths = set(re.findall(r"\b(tests/[\w/.]+)", text))
     assert paths, "no test paths found: the parsing below is stale"
     for p in paths:
         assert (ROOT / p).exists(), p
-    accuracy, speed = _help("accuracy.py"), _help("speed.py")
+    accuracy, speed = _help("accuracy.py", capsys), _help("speed.py", capsys)
     for budget in re.findall(r"--budget (\S+)", text):
         assert budget in accuracy, budget
     for suite in re.findall(r"--suite (\S+)", text):

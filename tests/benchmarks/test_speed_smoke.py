@@ -4,6 +4,7 @@ No timing is asserted (``STYLE.md``: timing never goes into a unit test); only t
 runs, that the JSON has every section with finite numbers, and that the Markdown report exists.
 """
 
+import importlib.util
 import json
 import math
 import subprocess
@@ -19,6 +20,13 @@ SECTIONS = (
     "profile", "pose_coder", "pose_heads", "memory", "load_average", "analysis",
 )
 VARIANTS = ("fasterrcnn", "posercnn", "posercnn_no_nl")
+
+
+def _load_module():
+    spec = importlib.util.spec_from_file_location("speed_benchmark", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def _numbers(obj, path="result"):
@@ -122,11 +130,9 @@ def test_rewrite_report_keeps_the_numbers_and_names_both_commits(quick_result, t
     for name in ("speed.json", "speed.md"):
         (tmp_path / name).write_text((out / name).read_text())
     (tmp_path / "speed.md").unlink()
-    proc = subprocess.run([sys.executable, str(SCRIPT), "--rewrite-report", "--output", str(tmp_path)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    returned = _load_module().main(["--rewrite-report", "--output", str(tmp_path)])  # main() as the command runs it
     rewritten = json.loads((tmp_path / "speed.json").read_text())
-    assert {k: v for k, v in rewritten.items() if k != "report_git"} == result
+    assert rewritten == returned and {k: v for k, v in rewritten.items() if k != "report_git"} == result
     md = (tmp_path / "speed.md").read_text()
     assert "rewritten from `speed.json` at commit" in md
     assert md.replace(md.split("\n")[2], "") == (out / "speed.md").read_text().replace(
@@ -134,17 +140,13 @@ def test_rewrite_report_keeps_the_numbers_and_names_both_commits(quick_result, t
 
 
 def test_rewrite_report_without_a_measurement_says_so(tmp_path):
-    proc = subprocess.run([sys.executable, str(SCRIPT), "--rewrite-report", "--output", str(tmp_path)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0 and f"no {tmp_path / 'speed.json'}" in proc.stderr
+    with pytest.raises(SystemExit) as exc:  # the interpreter prints the message and exits 1
+        _load_module().main(["--rewrite-report", "--output", str(tmp_path)])
+    assert f"--rewrite-report: no {tmp_path / 'speed.json'} (run the benchmark first)" == exc.value.code
 
 
 def test_a_quick_run_never_writes_into_the_committed_results():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("speed_benchmark", SCRIPT)
-    speed = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(speed)
+    speed = _load_module()
     results = SCRIPT.parent / "results"
     assert speed.output_folder(speed.parse_args([])) == results
     quick = speed.output_folder(speed.parse_args(["--quick"]))
@@ -156,11 +158,7 @@ def test_a_quick_run_never_writes_into_the_committed_results():
 def test_pose_roi_output_size_reaches_every_pose_model_and_the_builder_check():
     # --pose-roi-output-size builds both pose variants (and the builder they are checked against)
     # with that pooler, so a 7x7 run times the 7x7 branch and still compares like with like.
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("speed_benchmark", SCRIPT)
-    speed = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(speed)
+    speed = _load_module()
     settings = speed.make_settings(speed.parse_args(["--quick", "--pose-roi-output-size", "7"]))
     assert settings["pose_roi_output_size"] == 7
     objects = speed.make_objects(settings)
