@@ -46,7 +46,10 @@ Usage::
     python benchmarks/speed.py --pose-roi-output-size 7 --output benchmarks/results/speed_roi7x7  # the 7x7 branch
 
 Prints a table (ratios first) and writes ``speed.json`` and ``speed.md`` to ``--output``
-(default ``benchmarks/results``).
+(default ``benchmarks/results``). After each backbone and each later section it writes what it has
+to ``speed.partial.json`` there (atomically); ``--resume`` continues an interrupted run from it, at
+the same commit and settings, keeping the finished backbones: each ratio still comes from one
+invocation's interleaved rounds.
 """
 
 from __future__ import annotations
@@ -79,6 +82,7 @@ from torchvision.models.detection.backbone_utils import resnet_fpn_backbone
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
+PARTIAL = "speed.partial.json"  # an interrupted run's measurements so far (--resume)
 sys.path.insert(0, str(ROOT))
 
 from torchvision_pose.models import (  # noqa: E402
@@ -1460,7 +1464,10 @@ def write_markdown(result: dict[str, Any], path: Path) -> None:
         f"{loads['min_1min']:.1f}-{loads['max_1min']:.1f} during, {loads['end'][0]:.1f} at the end "
         f"(`/proc/pressure/cpu` at the end: `{loads['cpu_pressure_end']}`): {_load_reading(result)}"
         + (f" This report was rewritten from `speed.json` at commit `{result['report_git']['commit']}`"
-           f"{' (dirty working tree)' if result['report_git']['dirty'] else ''}." if result.get("report_git") else ""),
+           f"{' (dirty working tree)' if result['report_git']['dirty'] else ''}." if result.get("report_git") else "")
+        + (f" The run was interrupted and continued with `--resume` {len(result['resumed'])} time(s), keeping "
+           + "; then ".join(", ".join(r["kept"]) or "nothing" for r in result["resumed"])
+           + ": every ratio still comes from one invocation's interleaved rounds." if result.get("resumed") else ""),
         "",
         f"Settings: {s['width']}x{s['height']} input, the transform at `min_size={s['detector']['min_size']}, "
         f"max_size={s['detector']['max_size']}` (no resize), {s['num_objects']} objects "
@@ -1509,7 +1516,7 @@ def write_markdown(result: dict[str, Any], path: Path) -> None:
     if result.get("denormals"):
         lines += _denormal_lines(result["denormals"])
     lines += ["", "## Reading: why a target is missed, and what would fix it", "", *result["analysis"], ""]
-    path.write_text("\n".join(lines))
+    _write_atomic(path, "\n".join(lines))
 
 
 def analysis(result: dict[str, Any]) -> list[str]:
@@ -1737,7 +1744,39 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--skip-memory", action="store_true")
     p.add_argument("--rewrite-report", action="store_true",
                    help="measure nothing: write OUTPUT/speed.md again from OUTPUT/speed.json")
+    p.add_argument("--resume", action="store_true",
+                   help=f"continue an interrupted run from OUTPUT/{PARTIAL} (same commit and settings): the "
+                        "backbones and sections it finished are kept, the rest measured")
     return p.parse_args(argv)
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    """``path`` gets ``text`` through a temporary file beside it and a rename: a crash leaves the old file."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _resume_state(path: Path, settings: dict[str, Any], git: dict[str, Any]) -> dict[str, Any]:
+    """The state an interrupted run left in ``path``, if it was measured by this code with these settings."""
+    if not path.exists():
+        raise SystemExit(f"--resume: no {path} (nothing to continue; run without --resume)")
+    state = json.loads(path.read_text())
+    result = state["result"]
+    if result["git"]["commit"] != git["commit"]:
+        raise SystemExit(f"--resume: {path} was measured at commit {result['git']['commit']}, this is "
+                         f"{git['commit']}: its numbers are not this code's (check that commit out, or delete "
+                         "the file)")
+    # through JSON, so that tuples and lists compare as the file has them
+    now, then = json.loads(json.dumps(settings)), result["settings"]
+    changed = sorted(k for k in now.keys() | then.keys() if now.get(k) != then.get(k))
+    if changed:
+        raise SystemExit(f"--resume: {path} was measured with other settings ({', '.join(changed)}: "
+                         + "; ".join(f"{k} {then.get(k)!r} there, {now.get(k)!r} now" for k in changed)
+                         + "); give the same options, or delete the file")
+    if result["machine"]["cpu"] != _cpu_model():
+        raise SystemExit(f"--resume: {path} was measured on {result['machine']['cpu']!r}, this is {_cpu_model()!r}")
+    return state
 
 
 def rewrite_report(output: Path) -> dict[str, Any]:
@@ -1748,7 +1787,7 @@ def rewrite_report(output: Path) -> dict[str, Any]:
         raise SystemExit(f"--rewrite-report: no {path} (run the benchmark first)")
     result = json.loads(path.read_text())
     result["report_git"] = _git(exclude=[":(exclude)benchmarks/results"])
-    path.write_text(json.dumps(result, indent=1) + "\n")
+    _write_atomic(path, json.dumps(result, indent=1) + "\n")
     write_markdown(result, Path(output) / "speed.md")
     print(f"rewrote {Path(output) / 'speed.md'} from {path}")
     return result
@@ -1772,25 +1811,38 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         torch.set_num_threads(settings["threads"])
     settings["threads"] = torch.get_num_threads()
     torch.set_flush_denormal(settings["flush_denormal"])
-    loads: list = [os.getloadavg()]
-    pressure_start = cpu_pressure()
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    partial = out / PARTIAL
+    command = "python benchmarks/speed.py " + " ".join(sys.argv[1:] if argv is None else argv)
     t_start = time.perf_counter()
+    if args.resume:
+        state = _resume_state(partial, settings, _git())
+        result, done, loads = state["result"], state["done"], [tuple(x) for x in state["loads"]]
+        pressure_start, elapsed_before = state["cpu_pressure_start"], state["elapsed_s"]
+        phases: dict[str, float] = defaultdict(float, state["phase_s"])
+        result.setdefault("resumed", []).append({"command": command, "kept": list(done)})
+        loads.append(os.getloadavg())
+        print(f"speed.py: resuming {partial}: {', '.join(done) or 'nothing'} kept", flush=True)
+    else:
+        done, loads, elapsed_before = [], [os.getloadavg()], 0.0
+        pressure_start = cpu_pressure()
+        phases = defaultdict(float)
+        result = {
+            "command": command,
+            "git": _git(),
+            "machine": machine_info(settings["device"]),
+            "settings": settings,
+            "targets": TARGETS,
+            "inference": [],
+            "training": [],
+            "builders": {},
+            "denormals": {},
+            "profile": {},
+        }
     print(f"speed.py: backbones {settings['backbones']}, {settings['width']}x{settings['height']}, device "
-          f"{settings['device']}, {settings['threads']} torch thread(s), load average {loads[0]}", flush=True)
+          f"{settings['device']}, {settings['threads']} torch thread(s), load average {loads[-1]}", flush=True)
     objects = make_objects(settings)
-    result: dict[str, Any] = {
-        "command": "python benchmarks/speed.py " + " ".join(sys.argv[1:] if argv is None else argv),
-        "git": _git(),
-        "machine": machine_info(settings["device"]),
-        "settings": settings,
-        "targets": TARGETS,
-        "inference": [],
-        "training": [],
-        "builders": {},
-        "denormals": {},
-        "profile": {},
-    }
-    phases: dict[str, float] = defaultdict(float)
 
     def run(name: str, fn: Callable[[], Any]) -> Any:
         t0 = time.perf_counter()
@@ -1798,7 +1850,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         phases[name] += time.perf_counter() - t0
         return out
 
+    def finished(step: str) -> None:  # what is measured so far survives an interruption
+        done.append(step)
+        state = {"result": result, "done": done, "loads": loads, "phase_s": phases,
+                 "cpu_pressure_start": pressure_start, "elapsed_s": elapsed_before + time.perf_counter() - t_start}
+        _write_atomic(partial, json.dumps(state, indent=1) + "\n")
+
     for backbone in settings["backbones"]:
+        if f"backbone {backbone}" in done:
+            continue
         models = run("build", lambda: build_models(backbone, objects, settings))
         result["builders"][backbone] = run(
             "build", lambda: builder_check(backbone, objects, settings, models["posercnn"])
@@ -1811,11 +1871,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             result["profile"][backbone] = run("profile", lambda: bench_profile(backbone, models, objects, settings))
         result["training"] += run("training", lambda: bench_training(backbone, models, objects, settings, loads))
         del models
-    print("  PoseCoder ...", flush=True)
-    result["pose_coder"] = run("pose_coder", lambda: bench_pose_coder(settings, loads))
-    print("  PoseHead configurations ...", flush=True)
-    result["pose_heads"] = run("pose_heads", lambda: bench_pose_heads(settings, loads))
-    result["memory"] = run("memory", lambda: bench_memory(settings)) if settings["memory"] else []
+        finished(f"backbone {backbone}")
+    if "pose_coder" not in done:
+        print("  PoseCoder ...", flush=True)
+        result["pose_coder"] = run("pose_coder", lambda: bench_pose_coder(settings, loads))
+        finished("pose_coder")
+    if "pose_heads" not in done:
+        print("  PoseHead configurations ...", flush=True)
+        result["pose_heads"] = run("pose_heads", lambda: bench_pose_heads(settings, loads))
+        finished("pose_heads")
+    if "memory" not in done:
+        result["memory"] = run("memory", lambda: bench_memory(settings)) if settings["memory"] else []
+        finished("memory")
     result["phase_s"] = {k: round(v, 1) for k, v in phases.items()}
     loads.append(os.getloadavg())
     result["load_average"] = {
@@ -1827,15 +1894,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "max_1min": max(x[0] for x in loads),
         "samples_1min": [round(x[0], 2) for x in loads],
     }
-    result["elapsed_s"] = time.perf_counter() - t_start
+    result["elapsed_s"] = elapsed_before + time.perf_counter() - t_start
     result["analysis"] = analysis(result)
 
     print()
     print_table(result)
-    out = Path(args.output)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "speed.json").write_text(json.dumps(result, indent=1) + "\n")
+    _write_atomic(out / "speed.json", json.dumps(result, indent=1) + "\n")
     write_markdown(result, out / "speed.md")
+    partial.unlink()
     print(f"\nwrote {out / 'speed.json'} and {out / 'speed.md'} ({result['elapsed_s']:.0f} s)")
     return result
 

@@ -64,6 +64,7 @@ def test_every_section_is_written(quick_result):
     missing = [s for s in SECTIONS if s not in result]
     assert not missing, f"speed.json lacks {missing}"
     assert (out / "speed.md").read_text().startswith("# Speed of the pose branch")
+    assert sorted(p.name for p in out.iterdir()) == ["speed.json", "speed.md"]  # no partial or temporary file
     assert result["git"]["commit"] is None or len(result["git"]["commit"]) == 40
     assert isinstance(result["git"]["dirty"], bool)
     for key in ("cpu", "cores", "torch", "device", "torch_threads"):
@@ -169,3 +170,88 @@ def test_pose_roi_output_size_reaches_every_pose_model_and_the_builder_check():
     assert speed.builder_check("resnet18", objects, settings, models["posercnn"])["same_state_dict_shapes"]
     with pytest.raises(ValueError, match="--pose-roi-output-size must be >= 1, instead got 0"):
         speed.make_settings(speed.parse_args(["--pose-roi-output-size", "0"]))
+
+
+@pytest.fixture
+def speed_in_process(monkeypatch):
+    """The script's module, for calling ``main`` here; the torch threads and denormal mode it sets are restored."""
+    import torch
+
+    threads = torch.get_num_threads()
+    yield _load_module()
+    torch.set_num_threads(threads)
+    torch.set_flush_denormal(False)
+
+
+@pytest.mark.slow
+def test_an_interrupted_run_keeps_its_finished_parts_and_resume_measures_only_the_rest(
+        quick_result, tmp_path, monkeypatch, speed_in_process):
+    # The measurements are the quick run's (faked here: the bookkeeping is under test, not the timing).
+    _, quick, _ = quick_result
+    speed = speed_in_process
+    calls = []
+
+    def fake(name, value):
+        def measure(*args, **kwargs):
+            calls.append(name)
+            return value
+        monkeypatch.setattr(speed, name, measure)
+
+    for name, value in (("build_models", {"posercnn": None}), ("builder_check", quick["builders"]["resnet18"]),
+                        ("bench_inference", quick["inference"]), ("bench_denormals", quick["denormals"]["resnet18"]),
+                        ("bench_profile", quick["profile"]["resnet18"]), ("bench_training", quick["training"])):
+        fake(name, value)
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(speed, "bench_pose_coder", interrupted)
+    argv = ["--quick", "--output", str(tmp_path)]
+    with pytest.raises(KeyboardInterrupt):
+        speed.main(argv)
+    assert not (tmp_path / "speed.json").exists()
+    state = json.loads((tmp_path / speed.PARTIAL).read_text())
+    assert state["done"] == ["backbone resnet18"] and state["result"]["inference"] == quick["inference"]
+    assert state["result"]["training"] == quick["training"] and state["elapsed_s"] > 0
+
+    # --resume measures only what is missing, and the report says the run was continued.
+    calls.clear()
+    fake("bench_pose_coder", quick["pose_coder"])
+    fake("bench_pose_heads", quick["pose_heads"])
+    fake("bench_memory", quick["memory"])
+    result = speed.main([*argv, "--resume"])
+    assert calls == ["bench_pose_coder", "bench_pose_heads", "bench_memory"]
+    assert result["resumed"] == [{"command": "python benchmarks/speed.py " + " ".join([*argv, "--resume"]),
+                                  "kept": ["backbone resnet18"]}]
+    for key in ("inference", "training", "denormals", "profile", "builders", "pose_coder", "pose_heads", "memory"):
+        assert result[key] == quick[key], key
+    assert json.loads((tmp_path / "speed.json").read_text()) == json.loads(json.dumps(result))
+    assert not (tmp_path / speed.PARTIAL).exists()  # a finished run leaves only its report
+    assert result["elapsed_s"] >= state["elapsed_s"]
+    md = (tmp_path / "speed.md").read_text()
+    assert "continued with `--resume` 1 time(s), keeping backbone resnet18:" in md
+
+
+def test_resume_refuses_another_commit_other_settings_or_no_partial_run(tmp_path, speed_in_process):
+    speed = speed_in_process
+    argv = ["--quick", "--resume", "--output", str(tmp_path)]
+    with pytest.raises(SystemExit, match=rf"--resume: no {tmp_path / speed.PARTIAL} \(nothing to continue"):
+        speed.main(argv)
+    settings = speed.make_settings(speed.parse_args(["--quick"]))
+    settings["threads"] = 1  # as main records it
+    git = speed._git()
+    result = {"git": git, "settings": settings, "machine": {"cpu": speed._cpu_model()}}
+    path = tmp_path / speed.PARTIAL
+
+    def write(**changes):
+        path.write_text(json.dumps({"result": {**result, **changes}, "done": []}))
+
+    write(git={**git, "commit": "0" * 40})
+    with pytest.raises(SystemExit, match=f"was measured at commit {'0' * 40}, this is {git['commit']}"):
+        speed.main(argv)
+    write(settings={**settings, "num_objects": 5})
+    with pytest.raises(SystemExit, match=r"other settings \(num_objects: num_objects 5 there, 21 now\)"):
+        speed.main(argv)
+    write(machine={"cpu": "another CPU"})
+    with pytest.raises(SystemExit, match="was measured on 'another CPU'"):
+        speed.main(argv)
