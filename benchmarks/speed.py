@@ -187,8 +187,8 @@ def make_settings(args: argparse.Namespace) -> dict[str, Any]:
             # --quick: fewer proposals, so the box head's 1,000 RoIs a call do not make most of the smoke run
             "kwargs": {"rpn_pre_nms_top_n_test": 200, "rpn_post_nms_top_n_test": 100, "rpn_pre_nms_top_n_train": 200,
                        "rpn_post_nms_top_n_train": 100, "box_batch_size_per_image": 64} if quick else {},
-            "other": "torchvision defaults (rpn, box sampler, nms 0.5) but for kwargs; 5 trainable backbone stages, "
-                     "BatchNorm2d",
+            "other": "torchvision defaults (rpn, box sampler, nms 0.5), except kwargs (--quick only); 5 trainable "
+                     "backbone stages, BatchNorm2d",
         },
     }
 
@@ -1751,18 +1751,28 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    """``path`` gets ``text`` through a temporary file beside it and a rename: a crash leaves the old file."""
+    """``path`` gets ``text`` through a temporary file beside it and a rename: a process stopped or killed
+    meanwhile leaves the old file whole (no fsync: a power cut may not)."""
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
-def _resume_state(path: Path, settings: dict[str, Any], git: dict[str, Any]) -> dict[str, Any]:
-    """The state an interrupted run left in ``path``, if it was measured by this code with these settings."""
+def _resume_state(path: Path, settings: dict[str, Any], git: dict[str, Any],
+                  machine: dict[str, Any]) -> dict[str, Any]:
+    """The state an interrupted run left in ``path``, if this code (a clean checkout of the same commit),
+    these settings and this machine and software measured it."""
     if not path.exists():
         raise SystemExit(f"--resume: no {path} (nothing to continue; run without --resume)")
     state = json.loads(path.read_text())
     result = state["result"]
+    for name, g in (("that run's", result["git"]), ("this", git)):
+        if g["commit"] is None or g["dirty"]:
+            raise SystemExit(f"--resume: {name} checkout is {'not a git checkout' if g['commit'] is None else 'dirty'}"
+                             ", so whether the code is the same cannot be checked: measure from a clean checkout")
     if result["git"]["commit"] != git["commit"]:
         raise SystemExit(f"--resume: {path} was measured at commit {result['git']['commit']}, this is "
                          f"{git['commit']}: its numbers are not this code's (check that commit out, or delete "
@@ -1774,8 +1784,11 @@ def _resume_state(path: Path, settings: dict[str, Any], git: dict[str, Any]) -> 
         raise SystemExit(f"--resume: {path} was measured with other settings ({', '.join(changed)}: "
                          + "; ".join(f"{k} {then.get(k)!r} there, {now.get(k)!r} now" for k in changed)
                          + "); give the same options, or delete the file")
-    if result["machine"]["cpu"] != _cpu_model():
-        raise SystemExit(f"--resume: {path} was measured on {result['machine']['cpu']!r}, this is {_cpu_model()!r}")
+    changed = sorted(k for k in machine.keys() | result["machine"].keys() if machine.get(k) != result["machine"].get(k))
+    if changed:
+        raise SystemExit(f"--resume: {path} was measured on another machine or software ("
+                         + "; ".join(f"{k} {result['machine'].get(k)!r} there, {machine.get(k)!r} now" for k in changed)
+                         + ")")
     return state
 
 
@@ -1803,6 +1816,8 @@ def output_folder(args: argparse.Namespace) -> Path:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
+    if args.resume and args.quick and args.output is None:
+        raise SystemExit("--resume with --quick needs --output: --quick's default folder is a new temporary one")
     args.output = output_folder(args)
     if args.rewrite_report:
         return rewrite_report(args.output)
@@ -1817,13 +1832,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     command = "python benchmarks/speed.py " + " ".join(sys.argv[1:] if argv is None else argv)
     t_start = time.perf_counter()
     if args.resume:
-        state = _resume_state(partial, settings, _git())
+        state = _resume_state(partial, settings, _git(), machine_info(settings["device"]))
         result, done, loads = state["result"], state["done"], [tuple(x) for x in state["loads"]]
         pressure_start, elapsed_before = state["cpu_pressure_start"], state["elapsed_s"]
         phases: dict[str, float] = defaultdict(float, state["phase_s"])
         result.setdefault("resumed", []).append({"command": command, "kept": list(done)})
         loads.append(os.getloadavg())
         print(f"speed.py: resuming {partial}: {', '.join(done) or 'nothing'} kept", flush=True)
+    elif partial.exists():
+        raise SystemExit(f"{partial}: an interrupted run's measurements: --resume continues it (same options), or "
+                         "delete it to start again")
     else:
         done, loads, elapsed_before = [], [os.getloadavg()], 0.0
         pressure_start = cpu_pressure()
@@ -1856,33 +1874,39 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                  "cpu_pressure_start": pressure_start, "elapsed_s": elapsed_before + time.perf_counter() - t_start}
         _write_atomic(partial, json.dumps(state, indent=1) + "\n")
 
-    for backbone in settings["backbones"]:
-        if f"backbone {backbone}" in done:
-            continue
-        models = run("build", lambda: build_models(backbone, objects, settings))
-        result["builders"][backbone] = run(
-            "build", lambda: builder_check(backbone, objects, settings, models["posercnn"])
-        )
-        result["inference"] += run("inference", lambda: bench_inference(backbone, models, objects, settings, loads))
-        result["denormals"][backbone] = run(
-            "denormals", lambda: bench_denormals(backbone, models, objects, settings, loads)
-        )
-        if settings["profile"]:
-            result["profile"][backbone] = run("profile", lambda: bench_profile(backbone, models, objects, settings))
-        result["training"] += run("training", lambda: bench_training(backbone, models, objects, settings, loads))
-        del models
-        finished(f"backbone {backbone}")
-    if "pose_coder" not in done:
-        print("  PoseCoder ...", flush=True)
-        result["pose_coder"] = run("pose_coder", lambda: bench_pose_coder(settings, loads))
-        finished("pose_coder")
-    if "pose_heads" not in done:
-        print("  PoseHead configurations ...", flush=True)
-        result["pose_heads"] = run("pose_heads", lambda: bench_pose_heads(settings, loads))
-        finished("pose_heads")
-    if "memory" not in done:
-        result["memory"] = run("memory", lambda: bench_memory(settings)) if settings["memory"] else []
-        finished("memory")
+    try:
+        for backbone in settings["backbones"]:
+            if f"backbone {backbone}" in done:
+                continue
+            models = run("build", lambda: build_models(backbone, objects, settings))
+            result["builders"][backbone] = run(
+                "build", lambda: builder_check(backbone, objects, settings, models["posercnn"])
+            )
+            result["inference"] += run("inference", lambda: bench_inference(backbone, models, objects, settings, loads))
+            result["denormals"][backbone] = run(
+                "denormals", lambda: bench_denormals(backbone, models, objects, settings, loads)
+            )
+            if settings["profile"]:
+                result["profile"][backbone] = run("profile", lambda: bench_profile(backbone, models, objects, settings))
+            result["training"] += run("training", lambda: bench_training(backbone, models, objects, settings, loads))
+            del models
+            finished(f"backbone {backbone}")
+        if "pose_coder" not in done:
+            print("  PoseCoder ...", flush=True)
+            result["pose_coder"] = run("pose_coder", lambda: bench_pose_coder(settings, loads))
+            finished("pose_coder")
+        if "pose_heads" not in done:
+            print("  PoseHead configurations ...", flush=True)
+            result["pose_heads"] = run("pose_heads", lambda: bench_pose_heads(settings, loads))
+            finished("pose_heads")
+        if "memory" not in done:
+            result["memory"] = run("memory", lambda: bench_memory(settings)) if settings["memory"] else []
+            finished("memory")
+    except BaseException:  # Ctrl-C or an error (a SIGKILL says nothing): what finished is in the partial file
+        if done:
+            print(f"speed.py: stopped; {partial} keeps {', '.join(done)}: --resume continues", file=sys.stderr,
+                  flush=True)
+        raise
     result["phase_s"] = {k: round(v, 1) for k, v in phases.items()}
     loads.append(os.getloadavg())
     result["load_average"] = {

@@ -7,6 +7,7 @@ runs, that the JSON has every section with finite numbers, and that the Markdown
 import importlib.util
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -173,85 +174,115 @@ def test_pose_roi_output_size_reaches_every_pose_model_and_the_builder_check():
 
 
 @pytest.fixture
-def speed_in_process(monkeypatch):
-    """The script's module, for calling ``main`` here; the torch threads and denormal mode it sets are restored."""
+def speed_in_process():
+    """The script's module, for calling ``main`` here; the torch threads it sets are restored (the
+    denormal mode by the autouse fixture)."""
     import torch
 
     threads = torch.get_num_threads()
     yield _load_module()
     torch.set_num_threads(threads)
-    torch.set_flush_denormal(False)
+
+
+CLEAN = {"commit": "a" * 40, "dirty": False, "changed_files": 0}  # a clean checkout, whatever this one is
+
+
+def _as_backbone(rows, backbone):
+    return [{**row, "backbone": backbone} for row in rows]
 
 
 @pytest.mark.slow
 def test_an_interrupted_run_keeps_its_finished_parts_and_resume_measures_only_the_rest(
-        quick_result, tmp_path, monkeypatch, speed_in_process):
-    # The measurements are the quick run's (faked here: the bookkeeping is under test, not the timing).
+        quick_result, tmp_path, monkeypatch, capsys, speed_in_process):
+    # Two backbones, stopped in the second: the measurements are the quick run's, faked (the
+    # bookkeeping is under test, not the timing).
     _, quick, _ = quick_result
     speed = speed_in_process
+    monkeypatch.setattr(speed, "_git", lambda exclude=(): dict(CLEAN))
     calls = []
+    stop_in = {"mobilenet"}
 
-    def fake(name, value):
-        def measure(*args, **kwargs):
-            calls.append(name)
-            return value
+    def fake(name, value, backbone=False):
+        def measure(*args, **kwargs):  # a backbone's measurements take it first
+            calls.append((name, args[0]) if backbone else name)
+            if name == "bench_inference" and args[0] in stop_in:
+                raise KeyboardInterrupt
+            return _as_backbone(value, args[0]) if name in ("bench_inference", "bench_training") else value
         monkeypatch.setattr(speed, name, measure)
 
-    for name, value in (("build_models", {"posercnn": None}), ("builder_check", quick["builders"]["resnet18"]),
-                        ("bench_inference", quick["inference"]), ("bench_denormals", quick["denormals"]["resnet18"]),
-                        ("bench_profile", quick["profile"]["resnet18"]), ("bench_training", quick["training"])):
-        fake(name, value)
-
-    def interrupted(*args, **kwargs):
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(speed, "bench_pose_coder", interrupted)
-    argv = ["--quick", "--output", str(tmp_path)]
+    fake("build_models", {"posercnn": None}, backbone=True)
+    fake("builder_check", quick["builders"]["resnet18"], backbone=True)
+    fake("bench_inference", quick["inference"], backbone=True)
+    fake("bench_denormals", quick["denormals"]["resnet18"], backbone=True)
+    fake("bench_profile", quick["profile"]["resnet18"], backbone=True)
+    fake("bench_training", quick["training"], backbone=True)
+    for name in ("bench_pose_coder", "bench_pose_heads", "bench_memory"):
+        fake(name, quick[name.removeprefix("bench_")])
+    argv = ["--quick", "--backbones", "resnet18,mobilenet", "--output", str(tmp_path)]
     with pytest.raises(KeyboardInterrupt):
         speed.main(argv)
     assert not (tmp_path / "speed.json").exists()
-    state = json.loads((tmp_path / speed.PARTIAL).read_text())
+    partial = tmp_path / speed.PARTIAL
+    assert f"{partial} keeps backbone resnet18: --resume continues" in capsys.readouterr().err
+    state = json.loads(partial.read_text())
     assert state["done"] == ["backbone resnet18"] and state["result"]["inference"] == quick["inference"]
     assert state["result"]["training"] == quick["training"] and state["elapsed_s"] > 0
+    # Without --resume the partial run is not overwritten.
+    with pytest.raises(SystemExit, match="an interrupted run's measurements: --resume continues it"):
+        speed.main(argv)
 
-    # --resume measures only what is missing, and the report says the run was continued.
+    # --resume measures only what is missing, and keeps what the first invocation recorded.
     calls.clear()
-    fake("bench_pose_coder", quick["pose_coder"])
-    fake("bench_pose_heads", quick["pose_heads"])
-    fake("bench_memory", quick["memory"])
+    stop_in.clear()
     result = speed.main([*argv, "--resume"])
-    assert calls == ["bench_pose_coder", "bench_pose_heads", "bench_memory"]
+    assert calls == [(name, "mobilenet") for name in ("build_models", "builder_check", "bench_inference",
+                                                       "bench_denormals", "bench_profile", "bench_training")] + [
+        "bench_pose_coder", "bench_pose_heads", "bench_memory"]
     assert result["resumed"] == [{"command": "python benchmarks/speed.py " + " ".join([*argv, "--resume"]),
                                   "kept": ["backbone resnet18"]}]
-    for key in ("inference", "training", "denormals", "profile", "builders", "pose_coder", "pose_heads", "memory"):
+    assert result["inference"] == quick["inference"] + _as_backbone(quick["inference"], "mobilenet")
+    assert result["training"] == quick["training"] + _as_backbone(quick["training"], "mobilenet")
+    for key in ("pose_coder", "pose_heads", "memory"):
         assert result[key] == quick[key], key
-    assert json.loads((tmp_path / "speed.json").read_text()) == json.loads(json.dumps(result))
-    assert not (tmp_path / speed.PARTIAL).exists()  # a finished run leaves only its report
+    assert list(result["builders"]) == list(result["profile"]) == ["resnet18", "mobilenet"]
+    assert result["load_average"]["start"] == tuple(state["loads"][0])
+    assert result["load_average"]["cpu_pressure_start"] == state["cpu_pressure_start"]
+    assert result["phase_s"]["inference"] >= round(state["phase_s"]["inference"], 1)
     assert result["elapsed_s"] >= state["elapsed_s"]
+    assert json.loads((tmp_path / "speed.json").read_text()) == json.loads(json.dumps(result))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["speed.json", "speed.md"]  # the partial is gone
     md = (tmp_path / "speed.md").read_text()
     assert "continued with `--resume` 1 time(s), keeping backbone resnet18:" in md
 
 
-def test_resume_refuses_another_commit_other_settings_or_no_partial_run(tmp_path, speed_in_process):
+def test_resume_continues_only_the_same_code_settings_and_machine(tmp_path, speed_in_process):
     speed = speed_in_process
+    path = tmp_path / speed.PARTIAL
     argv = ["--quick", "--resume", "--output", str(tmp_path)]
-    with pytest.raises(SystemExit, match=rf"--resume: no {tmp_path / speed.PARTIAL} \(nothing to continue"):
+    with pytest.raises(SystemExit, match=re.escape(f"--resume: no {path} (nothing to continue")):
         speed.main(argv)
+    with pytest.raises(SystemExit, match="--resume with --quick needs --output"):
+        speed.main(["--quick", "--resume"])
     settings = speed.make_settings(speed.parse_args(["--quick"]))
     settings["threads"] = 1  # as main records it
-    git = speed._git()
-    result = {"git": git, "settings": settings, "machine": {"cpu": speed._cpu_model()}}
-    path = tmp_path / speed.PARTIAL
+    machine = speed.machine_info("cpu")
+    result = {"git": CLEAN, "settings": settings, "machine": machine}
 
-    def write(**changes):
-        path.write_text(json.dumps({"result": {**result, **changes}, "done": []}))
+    def resume(**changes):
+        state = {"result": {**result, **changes}, "done": []}
+        path.write_text(json.dumps(state))
+        return speed._resume_state(path, settings, CLEAN, machine)
 
-    write(git={**git, "commit": "0" * 40})
-    with pytest.raises(SystemExit, match=f"was measured at commit {'0' * 40}, this is {git['commit']}"):
-        speed.main(argv)
-    write(settings={**settings, "num_objects": 5})
+    assert resume() == {"result": json.loads(json.dumps(result)), "done": []}
+    with pytest.raises(SystemExit, match=f"was measured at commit {'0' * 40}, this is {'a' * 40}"):
+        resume(git={**CLEAN, "commit": "0" * 40})
+    with pytest.raises(SystemExit, match="that run's checkout is dirty, so whether the code is the same cannot"):
+        resume(git={**CLEAN, "dirty": True})
+    with pytest.raises(SystemExit, match="that run's checkout is not a git checkout"):
+        resume(git={**CLEAN, "commit": None})
     with pytest.raises(SystemExit, match=r"other settings \(num_objects: num_objects 5 there, 21 now\)"):
-        speed.main(argv)
-    write(machine={"cpu": "another CPU"})
-    with pytest.raises(SystemExit, match="was measured on 'another CPU'"):
-        speed.main(argv)
+        resume(settings={**settings, "num_objects": 5})
+    with pytest.raises(SystemExit, match=r"another machine or software \(cpu 'another CPU' there, "):
+        resume(machine={**machine, "cpu": "another CPU"})
+    with pytest.raises(SystemExit, match=r"torch '0.1' there, "):
+        resume(machine={**machine, "torch": "0.1"})
