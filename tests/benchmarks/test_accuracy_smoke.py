@@ -42,16 +42,18 @@ def _run(tmp, *extra):
 @pytest.fixture
 def run_main(capsys):
     """``main(argv)`` of the script in this process, returned as a ``CompletedProcess``: the code the command
-    line runs, without a new interpreter's imports (about 9 s a call on 2 cores)."""
+    line runs, without a new interpreter's imports (about 9 s a call on 2 cores). The subnormal mode it sets is
+    reset by the autouse fixture of tests/conftest.py."""
 
     def call(argv):
         capsys.readouterr()
+        rng = torch.get_rng_state()  # training seeds torch's global generator: later tests get theirs back
         try:
             code = _load_module().main(argv)
         except SystemExit as exc:  # argparse's refusals
             code = exc.code
         finally:
-            torch.set_flush_denormal(False)  # main floors subnormals for the whole process, as tvpose does
+            torch.set_rng_state(rng)
         out, err = capsys.readouterr()
         return subprocess.CompletedProcess(argv, code, out, err)
 
