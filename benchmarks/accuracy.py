@@ -83,6 +83,7 @@ YCBV_MODELS = ROOT.parent / "shared" / "data" / "ycbv_sample" / "models"
 
 from speed import _git, machine_info  # noqa: E402
 
+from torchvision_pose._files import atomic_write_text  # noqa: E402
 from torchvision_pose.engine.demo import DEFAULT as DEMO_RECIPE  # noqa: E402
 from torchvision_pose.engine.demo import QUICK as QUICK_RECIPE  # noqa: E402
 
@@ -701,9 +702,7 @@ def import_runs(paths: list[Path], suite: str, budget: str, plan: list[tuple[int
 
 
 def _write_json(path: Path, doc: dict[str, Any]) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(doc, indent=1) + "\n")
 
 
 def _gt_errors(model: torch.nn.Module, data: Any, device: torch.device) -> dict[str, Any]:

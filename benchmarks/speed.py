@@ -85,6 +85,7 @@ RESULTS = ROOT / "benchmarks" / "results"
 PARTIAL = "speed.partial.json"  # an interrupted run's measurements so far (--resume)
 sys.path.insert(0, str(ROOT))
 
+from torchvision_pose._files import atomic_write_text  # noqa: E402
 from torchvision_pose.models import (  # noqa: E402
     PoseHead,
     add_pose_head,
@@ -1516,7 +1517,7 @@ def write_markdown(result: dict[str, Any], path: Path) -> None:
     if result.get("denormals"):
         lines += _denormal_lines(result["denormals"])
     lines += ["", "## Reading: why a target is missed, and what would fix it", "", *result["analysis"], ""]
-    _write_atomic(path, "\n".join(lines))
+    atomic_write_text(path, "\n".join(lines))
 
 
 def analysis(result: dict[str, Any]) -> list[str]:
@@ -1750,17 +1751,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    """``path`` gets ``text`` through a temporary file beside it and a rename: a process stopped or killed
-    meanwhile leaves the old file whole (no fsync: a power cut may not)."""
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def _resume_state(path: Path, settings: dict[str, Any], git: dict[str, Any],
                   machine: dict[str, Any]) -> dict[str, Any]:
     """The state an interrupted run left in ``path``, if this code (a clean checkout of the same commit),
@@ -1800,7 +1790,7 @@ def rewrite_report(output: Path) -> dict[str, Any]:
         raise SystemExit(f"--rewrite-report: no {path} (run the benchmark first)")
     result = json.loads(path.read_text())
     result["report_git"] = _git(exclude=[":(exclude)benchmarks/results"])
-    _write_atomic(path, json.dumps(result, indent=1) + "\n")
+    atomic_write_text(path, json.dumps(result, indent=1) + "\n")
     write_markdown(result, Path(output) / "speed.md")
     print(f"rewrote {Path(output) / 'speed.md'} from {path}")
     return result
@@ -1872,7 +1862,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         done.append(step)
         state = {"result": result, "done": done, "loads": loads, "phase_s": phases,
                  "cpu_pressure_start": pressure_start, "elapsed_s": elapsed_before + time.perf_counter() - t_start}
-        _write_atomic(partial, json.dumps(state, indent=1) + "\n")
+        atomic_write_text(partial, json.dumps(state, indent=1) + "\n")
 
     try:
         for backbone in settings["backbones"]:
@@ -1923,7 +1913,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     print()
     print_table(result)
-    _write_atomic(out / "speed.json", json.dumps(result, indent=1) + "\n")
+    atomic_write_text(out / "speed.json", json.dumps(result, indent=1) + "\n")
     write_markdown(result, out / "speed.md")
     partial.unlink()
     print(f"\nwrote {out / 'speed.json'} and {out / 'speed.md'} ({result['elapsed_s']:.0f} s)")

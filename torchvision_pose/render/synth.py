@@ -52,6 +52,7 @@ import cv2
 import numpy as np
 import trimesh
 
+from torchvision_pose._files import atomic_write_text
 from torchvision_pose.render.backends import BACKENDS, RenderMesh, _material_image, create_renderer
 from torchvision_pose.render.backgrounds import ImageFolder
 from torchvision_pose.render.meshes import (
@@ -103,22 +104,6 @@ class SynthResult:
 # ------------------------------------------------------------------------------------ file i/o
 
 
-def _atomic_write_text(path: Path, text: str, fsync: bool = True) -> None:
-    # temp file + os.replace: readers see the old or the new file, never half of one
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            if fsync:
-                f.flush()
-                os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _bop_json(d: dict) -> str:
     # One top-level entry per line (as bop_toolkit's inout.save_json), keys in numeric order.
     def key(k):
@@ -131,7 +116,7 @@ def _bop_json(d: dict) -> str:
 
 
 def _write_json(path: Path, d: dict) -> None:
-    _atomic_write_text(path, _bop_json(d))
+    atomic_write_text(path, _bop_json(d))
 
 
 def _read_json(path: Path) -> Any:
@@ -501,7 +486,7 @@ def _save_record(split_dir: Path, rec: dict) -> None:
     parts = split_dir / f"{rec['scene_id']:06d}" / _PARTS
     parts.mkdir(parents=True, exist_ok=True)
     # no fsync per image: after a power cut a record may be empty, and is then re-rendered
-    _atomic_write_text(parts / f"{rec['im_id']:06d}.json", json.dumps(rec), fsync=False)
+    atomic_write_text(parts / f"{rec['im_id']:06d}.json", json.dumps(rec), fsync=False)
 
 
 def _read_part(path: Path) -> dict | None:
@@ -790,7 +775,7 @@ def generate_bop_dataset(
         "cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": float(depth_scale),
         "fx": float(K[0, 0]), "fy": float(K[1, 1]), "height": int(height), "width": int(width),
     })
-    _atomic_write_text(manifest_path, json.dumps(cfg, indent=1) + "\n")
+    atomic_write_text(manifest_path, json.dumps(cfg, indent=1) + "\n")
     split_dir.mkdir(parents=True, exist_ok=True)
 
     skipped = num_images - len(todo)
