@@ -1767,18 +1767,18 @@ def _resume_state(path: Path, settings: dict[str, Any], git: dict[str, Any],
         raise SystemExit(f"--resume: {path} was measured at commit {result['git']['commit']}, this is "
                          f"{git['commit']}: its numbers are not this code's (check that commit out, or delete "
                          "the file)")
-    # through JSON, so that tuples and lists compare as the file has them
-    now, then = json.loads(json.dumps(settings)), result["settings"]
-    changed = sorted(k for k in now.keys() | then.keys() if now.get(k) != then.get(k))
-    if changed:
-        raise SystemExit(f"--resume: {path} was measured with other settings ({', '.join(changed)}: "
-                         + "; ".join(f"{k} {then.get(k)!r} there, {now.get(k)!r} now" for k in changed)
-                         + "); give the same options, or delete the file")
-    changed = sorted(k for k in machine.keys() | result["machine"].keys() if machine.get(k) != result["machine"].get(k))
-    if changed:
-        raise SystemExit(f"--resume: {path} was measured on another machine or software ("
-                         + "; ".join(f"{k} {result['machine'].get(k)!r} there, {machine.get(k)!r} now" for k in changed)
-                         + ")")
+    def differences(then: dict[str, Any], now: dict[str, Any]) -> tuple[list[str], str]:
+        now = json.loads(json.dumps(now))  # so that tuples and lists compare as the file has them
+        keys = sorted(k for k in now.keys() | then.keys() if now.get(k) != then.get(k))
+        return keys, "; ".join(f"{k} {then.get(k)!r} there, {now.get(k)!r} now" for k in keys)
+
+    keys, said = differences(result["settings"], settings)
+    if keys:
+        raise SystemExit(f"--resume: {path} was measured with other settings ({', '.join(keys)}: {said}); give the "
+                         "same options, or delete the file")
+    keys, said = differences(result["machine"], machine)
+    if keys:
+        raise SystemExit(f"--resume: {path} was measured on another machine or software ({said})")
     return state
 
 
@@ -1854,9 +1854,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     def run(name: str, fn: Callable[[], Any]) -> Any:
         t0 = time.perf_counter()
-        out = fn()
+        value = fn()
         phases[name] += time.perf_counter() - t0
-        return out
+        return value
 
     def finished(step: str) -> None:  # what is measured so far survives an interruption
         done.append(step)
