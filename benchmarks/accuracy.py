@@ -42,7 +42,8 @@ the test split has), to tell under- from overfitting, and its errors on the test
 ground-truth boxes by thirds of box size; a finished run without these gets them on resume.
 A ``continues_runs`` budget trains each variant's finished run of another budget further (from its
 last checkpoint, on its data): ``cpu-long-det3x-finetune`` with the whole model trainable, so the
-pose loss reaches the backbone, and ``cpu-long-det3x-more``, its control, on the frozen features.
+pose loss reaches the backbone, ``cpu-long-det3x-more``, its control, on the frozen features, and
+``cpu-long-det3x-long``, 12,000 iterations on the frozen features at the pose stage's peak rate.
 ``--runs-from`` takes the finished runs of an earlier results file (its ``runs``) into the work
 folder, so that a report can add seeds or variants to a committed one without training its runs
 again (on another machine, or after the work folder is gone): each imported run is checked against
@@ -227,8 +228,8 @@ def _continued(runs_of: str, note: str, stage: dict[str, Any]) -> dict[str, Any]
 
 def _continuing_stage(name: str, trainable: str, iterations: int = 900, eval_every: int = 300,
                       **extra: Any) -> dict[str, Any]:
-    """A continuing stage: ``iterations`` at AdamW's 2e-4 (a fifth of the pose stage's peak), the
-    pose stage's RoIs."""
+    """A continuing stage: ``iterations`` at AdamW's 2e-4 (a fifth of the pose stage's peak) unless
+    ``extra`` says otherwise, the pose stage's RoIs."""
     return {"name": name, "trainable": trainable, "iterations": iterations, "optimizer": "adamw", "lr": 2e-4,
             "warmup_iters": 20, "pose_gt_jitter": 32, "pose_rois_per_image": 128, "val_split": "test",
             "eval_every": eval_every, **extra}
@@ -245,6 +246,13 @@ BUDGETS.update({
     "cpu-long-det3x-more": _continued("cpu-long-det3x", "each det3x run continued for 900 iterations on its frozen "
                                       "detector's cached features (the control of cpu-long-det3x-finetune)",
                                       _continuing_stage("more", "pose", feature_cache=1)),
+    # How far pose iterations alone go: 12,000 more (14,700 in all on these features, 16x cpu-long's
+    # pose stage; the prototype extrapolated 15-60x for 10 deg) at the pose stage's own peak rate.
+    "cpu-long-det3x-long": _continued("cpu-long-det3x", "each det3x run continued for 12,000 iterations on its "
+                                      "frozen detector's cached features at the pose stage's peak learning rate "
+                                      "(AdamW 1e-3, a fresh warm-up and cosine; 14,700 pose iterations in all)",
+                                      _continuing_stage("long", "pose", iterations=12000, eval_every=2000, lr=1e-3,
+                                                        feature_cache=1, checkpoint_every=1000)),
     "smoke-long-finetune": _continued("smoke-long", "smoke test of continues_runs only: numbers mean nothing",
                                       _continuing_stage("finetune", "all", iterations=2, eval_every=0,
                                                         pose_rois_per_image=16, pose_gt_jitter=4)),

@@ -498,6 +498,12 @@ def test_a_budget_continuing_runs_needs_them_finished_and_the_same_data_and_mode
     assert len(ft) == len(more) == 1 and ft[0]["trainable"] == "all" and more[0]["trainable"] == "pose"
     assert {k: v for k, v in ft[0].items() if k not in ("name", "trainable")} == {
         k: v for k, v in more[0].items() if k not in ("name", "trainable", "feature_cache")}
+    # The long control: det3x-more's stage but for its length, rate, evaluations and checkpoints.
+    (long,) = acc.BUDGETS["cpu-long-det3x-long"]["stages"]
+    changed = ("name", "iterations", "lr", "eval_every", "checkpoint_every")
+    assert (long["iterations"], long["lr"], long["eval_every"], long["checkpoint_every"]) == (12000, 1e-3, 2000, 1000)
+    assert {k: v for k, v in long.items() if k not in changed} == {
+        k: v for k, v in more[0].items() if k not in changed}
 
 
 def test_a_continuing_budget_needs_the_continued_detector_and_the_same_data(tmp_path, monkeypatch):
