@@ -51,6 +51,21 @@ class TestCheckBoxes:
             _checks.check_boxes(torch.tensor([[0.0, 0, 10, 10], [5.0, 5, 5, 9]]))
 
 
+def test_batched_intrinsics_error_names_the_bad_entry():
+    K = torch.tensor([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    bad = K.clone()
+    bad[2, 2] = 2.0
+    with pytest.raises(ValueError, match=r"K\[1\] must have last row \[0, 0, 1\], instead got \[0.0, 0.0, 2.0\]"):
+        _checks.check_intrinsics(torch.stack([K, bad, K]))
+
+
+def test_check_device():
+    x = torch.zeros(3, 3)
+    assert _checks.check_device(x, torch.device("cpu"), "K") is x
+    with pytest.raises(ValueError, match="intrinsics must be on the images' device cpu, instead got meta"):
+        _checks.check_device(x.to("meta"), torch.device("cpu"), "intrinsics")
+
+
 def test_empty_intrinsics_batch():
     assert _checks.check_intrinsics(torch.zeros(0, 3, 3)).shape == (0, 3, 3)
 

@@ -109,6 +109,11 @@ class TestObjectSet:
             objs.check_labels(torch.tensor([0, 2]))
         with pytest.raises(TypeError, match="integer"):
             objs.check_labels(torch.tensor([1.0]))
+        # bool and uint8 tensors index as masks: a label of 1 would select, not look up
+        for dtype in (torch.bool, torch.uint8):
+            with pytest.raises(TypeError, match=f"labels must be of integer type \\(not bool or uint8\\), instead got {dtype}"):
+                objs.check_labels(torch.tensor([1], dtype=dtype))
+        objs.check_labels(torch.tensor([1], dtype=torch.int32))
 
     def test_bad_points(self):
         with pytest.raises(ValueError, match=r"points\[0\] must have shape"):

@@ -80,6 +80,13 @@ def check_same_length(a: Tensor, b: Tensor, name_a: str, name_b: str) -> None:
         )
 
 
+def check_device(value: Tensor, device: torch.device, name: str, what: str = "the images'") -> Tensor:
+    """Raise ``ValueError`` unless ``value`` is on ``device`` (``what`` names whose device it is)."""
+    if value.device != device:
+        raise ValueError(f"{name} must be on {what} device {device}, instead got {value.device}")
+    return value
+
+
 def check_intrinsics(K: object, name: str = "K") -> Tensor:
     """Check camera intrinsics: ``(3, 3)`` or ``(N, 3, 3)``, finite, last row ``[0, 0, 1]``,
     positive focal lengths (hence invertible)."""
@@ -93,8 +100,11 @@ def check_intrinsics(K: object, name: str = "K") -> Tensor:
         return K
     last = Kb[:, 2]
     expected_last = torch.tensor([0.0, 0.0, 1.0], dtype=K.dtype, device=K.device)
-    if not torch.allclose(last, expected_last.expand_as(last)):
-        raise ValueError(f"{name} must have last row [0, 0, 1], instead got {last[0].tolist()}")
+    bad_last = ~torch.isclose(last, expected_last.expand_as(last)).all(dim=1)
+    if bool(bad_last.any()):
+        i = int(bad_last.nonzero()[0, 0])
+        where = f"{name}[{i}]" if K.dim() == 3 else name
+        raise ValueError(f"{where} must have last row [0, 0, 1], instead got {last[i].tolist()}")
     if Kb[:, 1, 0].abs().max() > 0:
         raise ValueError(f"{name} must be upper triangular, instead got K[1, 0] = {Kb[:, 1, 0].abs().max().item()}")
     fx, fy = Kb[:, 0, 0], Kb[:, 1, 1]

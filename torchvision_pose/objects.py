@@ -486,8 +486,9 @@ class ObjectSet(nn.Module):
 
     def check_labels(self, labels: Tensor, name: str = "labels") -> Tensor:
         """Raise ``ValueError`` unless every label is an object of this set (``1..C``)."""
-        if labels.is_floating_point():
-            raise TypeError(f"{name} must be of integer type, instead got {labels.dtype}")
+        # bool and uint8 tensors index as masks, not as labels
+        if labels.is_floating_point() or labels.is_complex() or labels.dtype in (torch.bool, torch.uint8):
+            raise TypeError(f"{name} must be of integer type (not bool or uint8), instead got {labels.dtype}")
         if labels.numel():
             lo, hi = int(labels.min()), int(labels.max())
             if lo < 1 or hi > len(self):

@@ -81,6 +81,11 @@ class TestPoseHead:
         assert out.shape == (0, 32)
         out.sum().backward()
 
+    def test_input_of_another_resolution(self):
+        with pytest.raises(ValueError, match=r"PoseHead input must have shape \(R, C, 14, 14\) \(its resolution\), "
+                                             r"instead got \(2, 16, 14, 7\)"):
+            small_head()(torch.randn(2, 16, 14, 7))
+
     @pytest.mark.parametrize(
         "kwargs, match",
         [

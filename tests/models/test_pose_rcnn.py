@@ -729,6 +729,19 @@ class TestBadInput:
         with pytest.raises(error, match=match), torch.no_grad():
             model(images(), **kwargs)
 
+    def test_intrinsics_on_another_device(self, model):
+        # checked before any value check, which would compute on that device
+        model.eval()
+        with pytest.raises(ValueError, match="intrinsics must be on the images' device cpu, instead got meta"), \
+                torch.no_grad():
+            model(images(), intrinsics=camera().to("meta"))
+        with pytest.raises(ValueError, match=r"intrinsics\[1\] must be on the images' device cpu, instead got meta"), \
+                torch.no_grad():
+            model(images(), intrinsics=[camera(), camera().to("meta")])
+        with pytest.raises(ValueError, match=r"targets\[1\]\['intrinsics'\] must be on the images' device cpu, "
+                                             r"instead got meta"), torch.no_grad():
+            model(images(), [{"intrinsics": camera()}, {"intrinsics": camera().to("meta")}])
+
     def test_images_must_be_a_list(self, model):
         with pytest.raises(TypeError, match="images must be a list of \\(C, H, W\\) tensors, instead got Tensor"):
             model.eval()(torch.rand(2, 3, H, W), intrinsics=camera())
@@ -742,6 +755,9 @@ class TestBadInput:
             tiny_model(objects, rotation_repr="euler")
         with pytest.raises(ValueError, match="objects must hold at least one object"):
             PoseRCNN(TinyBackbone(), ObjectSet([], torch.zeros(0, 4, 3)))
+        with pytest.raises(ValueError, match=r"pose_roi_pool.output_size must be square for the default PoseHead, "
+                                             r"instead got \(14, 7\); pass a pose_head"):
+            tiny_model(objects, pose_roi_pool=MultiScaleRoIAlign(["0"], (14, 7), 2))
 
 
 class TestPredictPoses:
@@ -776,5 +792,11 @@ class TestPredictPoses:
             model.predict_poses(imgs, box * 2, [torch.tensor([1])], camera())
         with pytest.raises(ValueError, match=r"labels\[0\] must be in"):
             model.predict_poses(imgs, box, [torch.tensor([99])], camera())
+        with pytest.raises(ValueError, match=r"boxes\[0\] must be on the images' device cpu, instead got meta"):
+            model.predict_poses(imgs, [box[0].to("meta")], [torch.tensor([1])], camera())
+        with pytest.raises(ValueError, match=r"labels\[0\] must be on the images' device cpu, instead got meta"):
+            model.predict_poses(imgs, box, [torch.tensor([1], device="meta")], camera())
+        with pytest.raises(TypeError, match=r"labels\[0\] must be of integer type \(not bool or uint8\)"):
+            model.predict_poses(imgs, box, [torch.tensor([1], dtype=torch.uint8)], camera())
         with pytest.raises(ValueError, match=r"boxes\[0\] must have positive width"):
             model.predict_poses(imgs, [torch.tensor([[10.0, 10.0, 10.0, 50.0]])], [torch.tensor([1])], camera())

@@ -164,6 +164,11 @@ class PoseHead(nn.Module):
         return isinstance(self.non_local, NonLocalBlock2d)
 
     def forward(self, x: Tensor) -> Tensor:
+        if not torch.jit.is_scripting() and (x.dim() != 4 or x.shape[-2:] != (self.resolution, self.resolution)):
+            raise ValueError(
+                f"PoseHead input must have shape (R, C, {self.resolution}, {self.resolution}) (its resolution), "
+                f"instead got {tuple(x.shape)}"
+            )
         x = self.non_local(x)
         x = self.convs(x)
         return torch.relu(self.fc(x.flatten(start_dim=1)))

@@ -58,7 +58,7 @@ from torchvision.ops import MultiScaleRoIAlign
 from torchvision.ops import misc as misc_nn_ops
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
-from torchvision_pose._checks import check_boxes, check_intrinsics, check_tensor
+from torchvision_pose._checks import check_boxes, check_device, check_intrinsics, check_tensor
 from torchvision_pose.models.pose_heads import BoxOnlyPosePredictor, PoseHead, PosePredictor
 from torchvision_pose.models.roi_heads import PoseRoIHeads, check_pose_targets
 from torchvision_pose.models.transform import PoseRCNNTransform
@@ -182,6 +182,11 @@ def _build_pose_branch(
         pose_roi_pool = MultiScaleRoIAlign(featmap_names=featmap_names, output_size=size or 14, sampling_ratio=2)
     if pose_head is None:
         output_size = getattr(pose_roi_pool, "output_size", (14, 14))
+        if isinstance(output_size, (tuple, list)) and len(set(output_size)) != 1:
+            raise ValueError(
+                f"pose_roi_pool.output_size must be square for the default PoseHead, instead got "
+                f"{tuple(output_size)}; pass a pose_head built for that size"
+            )
         resolution = output_size[0] if isinstance(output_size, (tuple, list)) else int(output_size)
         pose_head = PoseHead(
             out_channels,
@@ -235,7 +240,8 @@ def _attach_intrinsics(
     return out
 
 
-def _check_intrinsics_argument(intrinsics: object, targets: object, num_images: int) -> None:
+def _check_intrinsics_argument(intrinsics: object, targets: object, num_images: int,
+                               device: Optional[torch.device] = None) -> None:
     if intrinsics is None:
         return
     if isinstance(targets, (list, tuple)) and any(isinstance(t, dict) and "intrinsics" in t for t in targets):
@@ -246,6 +252,8 @@ def _check_intrinsics_argument(intrinsics: object, targets: object, num_images: 
     if isinstance(targets, (list, tuple)) and len(targets) != num_images:
         raise ValueError(f"targets must have one entry per image ({num_images}), instead got {len(targets)}")
     if isinstance(intrinsics, Tensor):
+        if device is not None:  # first: the value checks below would compute on the other device
+            check_device(intrinsics, device, "intrinsics")
         K = check_intrinsics(intrinsics, "intrinsics")
         if K.dim() == 3 and K.shape[0] != num_images:
             raise ValueError(
@@ -258,7 +266,10 @@ def _check_intrinsics_argument(intrinsics: object, targets: object, num_images: 
                 f"intrinsics must have one (3, 3) entry per image ({num_images}), instead got {len(intrinsics)}"
             )
         for i, K in enumerate(intrinsics):
-            K = check_intrinsics(check_tensor(K, f"intrinsics[{i}]"), f"intrinsics[{i}]")
+            K = check_tensor(K, f"intrinsics[{i}]")
+            if device is not None:
+                check_device(K, device, f"intrinsics[{i}]")
+            K = check_intrinsics(K, f"intrinsics[{i}]")
             if K.dim() != 2:
                 raise ValueError(f"intrinsics[{i}] must have shape (3, 3), instead got {tuple(K.shape)}")
     else:
@@ -479,7 +490,8 @@ class PoseRCNN(FasterRCNN):
         if not torch.jit.is_scripting():
             if not isinstance(images, (list, tuple)) or not all(isinstance(img, Tensor) for img in images):
                 raise TypeError(f"images must be a list of (C, H, W) tensors, instead got {type(images).__name__}")
-            _check_intrinsics_argument(intrinsics, targets, len(images))
+            device = images[0].device if len(images) else None
+            _check_intrinsics_argument(intrinsics, targets, len(images), device)
         targets = _attach_intrinsics(targets, intrinsics, len(images))
         if not torch.jit.is_scripting():
             if targets is None:
@@ -489,7 +501,8 @@ class PoseRCNN(FasterRCNN):
                     "intrinsics are required at inference: pass model(images, intrinsics=K) with K (3, 3) or "
                     "one (3, 3) per image, or targets=[{'intrinsics': K}, ...]; instead got neither"
                 )
-            check_pose_targets(targets, self.objects, training=self.training, num_images=len(images))
+            check_pose_targets(targets, self.objects, training=self.training, num_images=len(images),
+                               device=images[0].device if len(images) else None)
 
         original_image_sizes: list[tuple[int, int]] = []
         for img in images:
@@ -561,11 +574,15 @@ class PoseRCNN(FasterRCNN):
             )
         if intrinsics is None:
             raise ValueError("intrinsics must be given: (3, 3) shared by all images or one (3, 3) per image, instead got None")
-        _check_intrinsics_argument(intrinsics, None, len(images))
+        device = images[0].device if len(images) else None
+        _check_intrinsics_argument(intrinsics, None, len(images), device)
         targets = _attach_intrinsics(None, intrinsics, len(images))
         if targets is None:  # unreachable with intrinsics given; keeps the type checker and TorchScript honest
             raise ValueError("intrinsics must be given")
         for i, (b, lab) in enumerate(zip(boxes, labels)):
+            if device is not None:
+                check_device(check_tensor(b, f"boxes[{i}]"), device, f"boxes[{i}]")
+                check_device(check_tensor(lab, f"labels[{i}]"), device, f"labels[{i}]")
             check_boxes(b, f"boxes[{i}]")
             if lab.shape != (b.shape[0],):
                 raise ValueError(f"labels[{i}] must have shape ({b.shape[0]},), instead got {tuple(lab.shape)}")

@@ -30,6 +30,7 @@ from torchvision.ops import boxes as box_ops
 
 from torchvision_pose._checks import (
     check_boxes,
+    check_device,
     check_finite,
     check_floating,
     check_intrinsics,
@@ -354,7 +355,8 @@ def jitter_boxes(
 # ------------------------------------------------------------------------------------------------
 
 
-def check_pose_targets(targets: object, objects: ObjectSet, *, training: bool, num_images: int) -> None:
+def check_pose_targets(targets: object, objects: ObjectSet, *, training: bool, num_images: int,
+                       device: Optional[torch.device] = None) -> None:
     """Check the targets of a pose model; raise ``ValueError`` / ``TypeError`` naming the field.
 
     In training every target needs ``boxes`` ``(N, 4)`` float with positive sizes, ``labels``
@@ -368,6 +370,7 @@ def check_pose_targets(targets: object, objects: ObjectSet, *, training: bool, n
         objects: the model's object set (for the label range).
         training: whether the model is training.
         num_images: the number of images (one target each).
+        device: the images' device, if given every tensor of the targets must be on it.
 
     Example:
         >>> objects = ObjectSet.from_points([torch.rand(200, 3) * 0.1], names=["a"], num_points=32)
@@ -378,6 +381,11 @@ def check_pose_targets(targets: object, objects: ObjectSet, *, training: bool, n
         raise TypeError(f"targets must be a list of dicts, instead got {type(targets).__name__}")
     if len(targets) != num_images:
         raise ValueError(f"targets must have one entry per image ({num_images}), instead got {len(targets)}")
+    if device is not None:
+        for i, t in enumerate(targets):
+            for k, v in (t.items() if isinstance(t, dict) else ()):
+                if isinstance(v, Tensor):
+                    check_device(v, device, f"targets[{i}][{k!r}]")
     devices = {v.device.type for t in targets if isinstance(t, dict) for v in t.values() if isinstance(v, Tensor)}
     # Under autocast, R^T R would be computed in half precision and valid rotations rejected.
     with contextlib.ExitStack() as stack:
