@@ -99,6 +99,7 @@ def test_open_dataset_names_what_is_missing(tmp_path):
     (tmp_path / "image_sets" / "keyframe.txt").write_text("0048/000001\n")
     assert _ycbv_image_set(str(tmp_path), "keyframe") == str(tmp_path / "image_sets" / "keyframe.txt")
     assert _ycbv_image_set(str(tmp_path), "all") is None
+    assert _ycbv_image_set(str(tmp_path), "data_syn") == "data_syn"  # a folder, passed by name
     with pytest.raises(FileNotFoundError, match=r"image sets there: \['keyframe'\]"):
         _ycbv_image_set(str(tmp_path), "train")
 

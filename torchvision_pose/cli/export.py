@@ -40,11 +40,12 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="export format (default: torchscript)")
     p.add_argument("--method", choices=("auto", "script", "trace"), default="auto",
                    help="TorchScript: script, trace, or script with a fallback to trace (default: auto)")
-    p.add_argument("--image", metavar="PATH", help="example image (default: the first test image of the "
-                   "checkpoint's dataset, else random noise of --image-size)")
+    p.add_argument("--image", metavar="PATH", help="example image (default: the first image of the "
+                   "checkpoint's validation split, else of its training split, when its dataset is on disk; "
+                   "else random noise of the run's synthetic image size)")
     p.add_argument("--intrinsics", metavar="K", help="intrinsics of --image: 'fx,fy,cx,cy', 9 numbers or a JSON file")
     p.add_argument("--image-size", type=positive_int, nargs=2, metavar=("W", "H"),
-                   help="size of the random example image when no image is available")
+                   help="use a random example image of this size instead of a dataset image")
     p.add_argument("--score-threshold", type=float, metavar="S",
                    help="box score threshold compiled into the export (default: the model's)")
     p.set_defaults(func=run)

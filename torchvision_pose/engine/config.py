@@ -72,8 +72,8 @@ class TrainConfig:
                         choices=DATASET_KINDS, group="data")
     data: str | None = _opt(None, "dataset root (BOP: the folder holding models/ and the split folders; "
                             "synthetic: where to generate it, default OUTPUT/data)", metavar="DIR", group="data")
-    split: str = _opt("train", "training split (BOP: e.g. train_pbr; YCB-Video: train or train_synt)",
-                      group="data")
+    split: str = _opt("train", "training split (BOP: e.g. train_pbr; YCB-Video: an image set of ROOT/image_sets "
+                      "such as train or keyframe, a list file, data_syn or all)", group="data")
     val_split: str | None = _opt("test", "split evaluated periodically and at the end ('none' to skip)",
                                  group="data")
     val_max_images: int | None = _opt(None, "evaluate on at most this many images of the val split",

@@ -266,6 +266,8 @@ def generate_synthetic(root: str | os.PathLike, *, splits: Sequence[tuple[str, i
 def _ycbv_image_set(root: str, split: str) -> str | None:
     if split in ("all", ""):
         return None
+    if split == "data_syn":  # every synthetic frame (a folder, not a list: YCBVideoDataset takes the name)
+        return split
     candidate = os.path.join(root, "image_sets", f"{split}.txt")
     if os.path.isfile(candidate):
         return candidate
@@ -275,7 +277,7 @@ def _ycbv_image_set(root: str, split: str) -> str | None:
         os.path.join(root, "image_sets")) else []
     raise FileNotFoundError(
         f"YCB-Video split {split!r}: neither {candidate} nor a list file {split!r} exists"
-        + (f"; image sets there: {sets}" if sets else "") + " ('all' takes every frame)"
+        + (f"; image sets there: {sets}" if sets else "") + " ('all' takes every frame, 'data_syn' every synthetic one)"
     )
 
 

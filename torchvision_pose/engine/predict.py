@@ -54,8 +54,8 @@ VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".m
 @dataclass
 class InputImage:
     """One image to predict on: ``image`` ``(3, H, W)`` uint8 RGB, its output ``name``, and the
-    BOP ids it is known by (``im_id`` from a numeric file name; ``scene_id`` from a BOP
-    ``<scene>/rgb/`` folder, else ``None``)."""
+    BOP ids it is known by (``im_id`` from a numeric file name, or a video frame's index;
+    ``scene_id`` from a BOP ``<scene>/rgb/`` folder, else ``None``)."""
 
     name: str
     image: torch.Tensor
@@ -207,8 +207,8 @@ def _image_files(spec: str) -> list[str]:
 def iter_images(spec: str, *, stride: int = 1, max_images: int | None = None) -> Iterator[InputImage]:
     """The images named by ``spec`` (folder, glob, image file or video file), in order.
 
-    Video frames are named ``frame_000000``, ... and have no BOP ids; ``stride`` keeps every
-    ``stride``-th frame (or image).
+    Video frames are named ``frame_000000``, ... and take their frame index (counted before
+    ``stride``) as ``im_id``, no ``scene_id``; ``stride`` keeps every ``stride``-th frame (or image).
     """
     if stride < 1:
         raise ValueError(f"stride must be >= 1, instead got {stride}")
