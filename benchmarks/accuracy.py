@@ -82,7 +82,7 @@ ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
 YCBV_MODELS = ROOT.parent / "shared" / "data" / "ycbv_sample" / "models"
 
-from speed import _git, machine_info  # noqa: E402
+from speed import _cpu_line, _git, machine_info  # noqa: E402
 
 from torchvision_pose._files import atomic_write_text  # noqa: E402
 from torchvision_pose.engine.demo import DEFAULT as DEMO_RECIPE  # noqa: E402
@@ -950,7 +950,7 @@ def _markdown(doc: dict[str, Any]) -> str:
         f"Suite `{doc['suite']}` ({doc['suite_settings']['sampler']} scenes, {doc['suite_settings']['objects']} objects), "
         f"budget `{doc['budget']}` ({budget['note']}). Status: **{status}**.", "",
         f"Commit `{git['commit']}`" + (" (with uncommitted changes)" if git["dirty"] else "")
-        + f" (this report); runs trained at {_run_commits(doc['runs'])}; machine: {doc['machine']['cpu']}, "
+        + f" (this report); runs trained at {_run_commits(doc['runs'])}; machine: {_cpu_line(doc['machine'])}, "
         f"{doc['machine']['cores']} cores, device {doc['machine']['device']}; "
         f"load average at the end {', '.join(f'{x:.1f}' for x in doc['load_average'])}.", "",
         f"Command: `{doc['command']}`", "",

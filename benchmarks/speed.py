@@ -1213,6 +1213,9 @@ def _cpu_model() -> str:
 def machine_info(device: str) -> dict[str, Any]:
     info = {
         "cpu": _cpu_model(),
+        # The instruction set torch's CPU kernels dispatch to (AVX2, AVX512, ...): a VM's CPU name can
+        # hide it ("AMD EPYC"), and two such machines' trainings differ in their last bits.
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "cores": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
         "platform": platform.platform(),
@@ -1451,6 +1454,11 @@ def _load_reading(result: dict[str, Any]) -> str:
             "so wall and CPU times agree.")
 
 
+def _cpu_line(m: dict[str, Any]) -> str:
+    """The CPU's name with its kernels' instruction set (absent from results written before it)."""
+    return m["cpu"] + (f" ({m['cpu_capability']})" if m.get("cpu_capability") else "")
+
+
 def write_markdown(result: dict[str, Any], path: Path) -> None:
     s, m, g = result["settings"], result["machine"], result["git"]
     loads = result["load_average"]
@@ -1459,7 +1467,7 @@ def write_markdown(result: dict[str, Any], path: Path) -> None:
         "# Speed of the pose branch (`benchmarks/speed.py`)",
         "",
         f"`{result['command']}` at commit `{g['commit']}`{' (dirty working tree)' if g['dirty'] else ''}; "
-        f"{m['cpu']}, {m['cores']} cores, torch {m['torch']} ({m['torch_threads']} thread"
+        f"{_cpu_line(m)}, {m['cores']} cores, torch {m['torch']} ({m['torch_threads']} thread"
         f"{'s' if m['torch_threads'] != 1 else ''}), torchvision {m['torchvision']}, device {m['device']}"
         f"{' (' + m['gpu'] + ')' if 'gpu' in m else ''}. Load average (1 min) {loads['start'][0]:.1f} at the start, "
         f"{loads['min_1min']:.1f}-{loads['max_1min']:.1f} during, {loads['end'][0]:.1f} at the end "

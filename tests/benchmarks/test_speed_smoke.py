@@ -68,8 +68,11 @@ def test_every_section_is_written(quick_result):
     assert sorted(p.name for p in out.iterdir()) == ["speed.json", "speed.md"]  # no partial or temporary file
     assert result["git"]["commit"] is None or len(result["git"]["commit"]) == 40
     assert isinstance(result["git"]["dirty"], bool)
-    for key in ("cpu", "cores", "torch", "device", "torch_threads"):
+    for key in ("cpu", "cpu_capability", "cores", "torch", "device", "torch_threads"):
         assert key in result["machine"]
+    # the kernels' instruction set is named beside the CPU (a VM may call two CPUs "AMD EPYC")
+    m = result["machine"]
+    assert f"{m['cpu']} ({m['cpu_capability']}), {m['cores']} cores" in (out / "speed.md").read_text()
     assert set(result["targets"]) == {"inference_ratio_max", "training_ratio_max", "pose_coder_speedup_min"}
 
 
@@ -286,3 +289,5 @@ def test_resume_continues_only_the_same_code_settings_and_machine(tmp_path, spee
         resume(machine={**machine, "cpu": "another CPU"})
     with pytest.raises(SystemExit, match=r"torch '0.1' there, "):
         resume(machine={**machine, "torch": "0.1"})
+    with pytest.raises(SystemExit, match=r"cpu_capability 'AVX2' there, "):
+        resume(machine={**machine, "cpu_capability": "AVX2" if machine["cpu_capability"] != "AVX2" else "AVX512"})
