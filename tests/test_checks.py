@@ -57,6 +57,14 @@ def test_batched_intrinsics_error_names_the_bad_entry():
     bad[2, 2] = 2.0
     with pytest.raises(ValueError, match=r"K\[1\] must have last row \[0, 0, 1\], instead got \[0.0, 0.0, 2.0\]"):
         _checks.check_intrinsics(torch.stack([K, bad, K]))
+    lower, flat = K.clone(), K.clone()
+    lower[1, 0], flat[1, 1] = 3.0, -7.0
+    with pytest.raises(ValueError, match=r"K\[2\] must be upper triangular, instead got K\[1, 0\] = 3.0"):
+        _checks.check_intrinsics(torch.stack([K, K, lower]))
+    with pytest.raises(ValueError, match=r"K\[1\] must have positive focal lengths .*instead got fx=500.0, fy=-7.0"):
+        _checks.check_intrinsics(torch.stack([K, flat]))
+    with pytest.raises(ValueError, match=r"^K must have positive focal lengths .*instead got fx=500.0, fy=-7.0"):
+        _checks.check_intrinsics(flat)
 
 
 def test_check_device():

@@ -107,11 +107,12 @@ class TestObjectSet:
         objs.check_labels(torch.tensor([1, 1]))
         with pytest.raises(ValueError, match=r"labels must be in \[1, 1\]"):
             objs.check_labels(torch.tensor([0, 2]))
-        with pytest.raises(TypeError, match="integer"):
+        with pytest.raises(TypeError, match=r"labels must be of int64 \(or int32\) type, instead got torch.float32"):
             objs.check_labels(torch.tensor([1.0]))
-        # bool and uint8 tensors index as masks: a label of 1 would select, not look up
-        for dtype in (torch.bool, torch.uint8):
-            with pytest.raises(TypeError, match=f"labels must be of integer type \\(not bool or uint8\\), instead got {dtype}"):
+        # bool and uint8 tensors index as masks (a label of 1 would select, not look up), and torch
+        # indexes with no other integer type than int64 and int32
+        for dtype in (torch.bool, torch.uint8, torch.int8, torch.int16):
+            with pytest.raises(TypeError, match=rf"labels must be of int64 \(or int32\) type, instead got {dtype}"):
                 objs.check_labels(torch.tensor([1], dtype=dtype))
         objs.check_labels(torch.tensor([1], dtype=torch.int32))
 

@@ -100,18 +100,26 @@ def check_intrinsics(K: object, name: str = "K") -> Tensor:
         return K
     last = Kb[:, 2]
     expected_last = torch.tensor([0.0, 0.0, 1.0], dtype=K.dtype, device=K.device)
-    bad_last = ~torch.isclose(last, expected_last.expand_as(last)).all(dim=1)
-    if bool(bad_last.any()):
-        i = int(bad_last.nonzero()[0, 0])
-        where = f"{name}[{i}]" if K.dim() == 3 else name
+
+    def first(bad: Tensor) -> tuple[int, str]:  # the first bad entry, named as the caller knows it
+        i = int(bad.nonzero()[0, 0])
+        return i, f"{name}[{i}]" if K.dim() == 3 else name
+
+    bad = ~torch.isclose(last, expected_last.expand_as(last)).all(dim=1)
+    if bool(bad.any()):
+        i, where = first(bad)
         raise ValueError(f"{where} must have last row [0, 0, 1], instead got {last[i].tolist()}")
-    if Kb[:, 1, 0].abs().max() > 0:
-        raise ValueError(f"{name} must be upper triangular, instead got K[1, 0] = {Kb[:, 1, 0].abs().max().item()}")
+    bad = Kb[:, 1, 0] != 0
+    if bool(bad.any()):
+        i, where = first(bad)
+        raise ValueError(f"{where} must be upper triangular, instead got K[1, 0] = {Kb[i, 1, 0].item()}")
     fx, fy = Kb[:, 0, 0], Kb[:, 1, 1]
-    if bool((fx <= 0).any()) or bool((fy <= 0).any()):
+    bad = (fx <= 0) | (fy <= 0)
+    if bool(bad.any()):
+        i, where = first(bad)
         raise ValueError(
-            f"{name} must have positive focal lengths (fx, fy > 0; a singular K is not a camera), "
-            f"instead got fx={fx.min().item()}, fy={fy.min().item()}"
+            f"{where} must have positive focal lengths (fx, fy > 0; a singular K is not a camera), "
+            f"instead got fx={fx[i].item()}, fy={fy[i].item()}"
         )
     return K
 

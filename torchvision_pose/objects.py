@@ -486,9 +486,9 @@ class ObjectSet(nn.Module):
 
     def check_labels(self, labels: Tensor, name: str = "labels") -> Tensor:
         """Raise ``ValueError`` unless every label is an object of this set (``1..C``)."""
-        # bool and uint8 tensors index as masks, not as labels
-        if labels.is_floating_point() or labels.is_complex() or labels.dtype in (torch.bool, torch.uint8):
-            raise TypeError(f"{name} must be of integer type (not bool or uint8), instead got {labels.dtype}")
+        # the integer types torch indexes with (bool and uint8 index as masks, not as labels)
+        if labels.dtype not in (torch.int64, torch.int32):
+            raise TypeError(f"{name} must be of int64 (or int32) type, instead got {labels.dtype}")
         if labels.numel():
             lo, hi = int(labels.min()), int(labels.max())
             if lo < 1 or hi > len(self):

@@ -289,5 +289,6 @@ def test_resume_continues_only_the_same_code_settings_and_machine(tmp_path, spee
         resume(machine={**machine, "cpu": "another CPU"})
     with pytest.raises(SystemExit, match=r"torch '0.1' there, "):
         resume(machine={**machine, "torch": "0.1"})
-    with pytest.raises(SystemExit, match=r"cpu_capability 'AVX2' there, "):
-        resume(machine={**machine, "cpu_capability": "AVX2" if machine["cpu_capability"] != "AVX2" else "AVX512"})
+    other = "AVX2" if machine["cpu_capability"] != "AVX2" else "AVX512"
+    with pytest.raises(SystemExit, match=re.escape(f"cpu_capability {other!r} there, {machine['cpu_capability']!r} now")):
+        resume(machine={**machine, "cpu_capability": other})

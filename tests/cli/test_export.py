@@ -105,3 +105,23 @@ def test_an_example_without_detections_is_said_to_check_no_poses(tmp_path, tmp_p
     assert result.num_detections == 0 and result.verified
     assert any("the example gave no detections, so the check compared no poses" in n for n in result.notes)
     assert (tmp_path / "m.pt").exists() and not (tmp_path / ".m.pt.tmp").exists()
+
+
+def test_example_input_falls_back_from_split_to_split_to_noise(tmp_path_factory):
+    from torchvision_pose.engine.export import example_input
+
+    run = tiny.tiny_run(tmp_path_factory)
+    _, objects, _ = load_trained_model(run)
+    data = str(tiny.data_dir(tmp_path_factory))
+    test0, _ = open_eval_dataset("synthetic", data, "test", objects)[0]
+    base = {"dataset": "synthetic", "data": data, "synthetic_size": [40, 30]}
+    # the validation split's first image; a missing one falls back to the training split
+    img, K = example_input({"config": {**base, "val_split": "test", "split": "nope"}}, objects)
+    assert torch.equal(img, test0) and K.shape == (3, 3)
+    img, _ = example_input({"config": {**base, "val_split": "nope", "split": "test"}}, objects)
+    assert torch.equal(img, test0)
+    # neither split there: noise of the run's synthetic size; image_size: noise, data or not
+    img, _ = example_input({"config": {**base, "val_split": "nope", "split": "none_either"}}, objects)
+    assert img.shape == (3, 30, 40)
+    img, K = example_input({"config": {**base, "val_split": "test"}}, objects, image_size=(64, 48))
+    assert img.shape == (3, 48, 64) and not torch.equal(img[:, :1, :1], test0[:, :1, :1])

@@ -741,6 +741,10 @@ class TestBadInput:
         with pytest.raises(ValueError, match=r"targets\[1\]\['intrinsics'\] must be on the images' device cpu, "
                                              r"instead got meta"), torch.no_grad():
             model(images(), [{"intrinsics": camera()}, {"intrinsics": camera().to("meta")}])
+        # a tensor the model does not read may be anywhere (torchvision ignores it too)
+        with torch.no_grad():
+            out = model(images(), [{"intrinsics": camera(), "image_id": torch.zeros(1, device="meta")}] * 2)
+        assert len(out) == 2
 
     def test_images_must_be_a_list(self, model):
         with pytest.raises(TypeError, match="images must be a list of \\(C, H, W\\) tensors, instead got Tensor"):
@@ -796,7 +800,7 @@ class TestPredictPoses:
             model.predict_poses(imgs, [box[0].to("meta")], [torch.tensor([1])], camera())
         with pytest.raises(ValueError, match=r"labels\[0\] must be on the images' device cpu, instead got meta"):
             model.predict_poses(imgs, box, [torch.tensor([1], device="meta")], camera())
-        with pytest.raises(TypeError, match=r"labels\[0\] must be of integer type \(not bool or uint8\)"):
+        with pytest.raises(TypeError, match=r"labels\[0\] must be of int64 \(or int32\) type, instead got torch.uint8"):
             model.predict_poses(imgs, box, [torch.tensor([1], dtype=torch.uint8)], camera())
         with pytest.raises(ValueError, match=r"boxes\[0\] must have positive width"):
             model.predict_poses(imgs, [torch.tensor([[10.0, 10.0, 10.0, 50.0]])], [torch.tensor([1])], camera())

@@ -177,21 +177,22 @@ class TestPoseCoder:
 
     @pytest.mark.parametrize("parameterization", ["roi", "direct"])
     def test_depth_code_is_clipped_before_exp(self, parameterization):
-        # A diverging head's depth code: decoded at the clip log(1e6), finite, instead of
-        # exp(100) = inf and 0 * inf = NaN; below the clip nothing changes.
+        # A diverging head's depth code: decoded at the clamp +-log(1e6), finite and non-zero,
+        # instead of exp(100) = inf (and 0 * inf = NaN) or exp(-800) = 0; inside it nothing changes.
         K = make_K(fx=500.0, fy=400.0)
         boxes = torch.tensor([[270.0, 190.0, 370.0, 290.0]], dtype=torch.float64)  # centred: R_roi = I
         s = torch.tensor([0.2], dtype=torch.float64)
         z_unit = 0.2 * math.sqrt(500.0 * 400.0 / (100.0 * 100.0)) if parameterization == "roi" else 1.0
         coder = PoseCoder(parameterization=parameterization)
         rot = torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
-        for delta_z, z in ((100.0, z_unit * 1e6), (13.0, z_unit * math.exp(13.0)), (-30.0, z_unit * math.exp(-30.0))):
+        for delta_z, z in ((100.0, z_unit * 1e6), (13.0, z_unit * math.exp(13.0)), (-13.0, z_unit * math.exp(-13.0)),
+                           (-800.0, z_unit * 1e-6)):
             trans = torch.tensor([[0.0, 0.0, delta_z]], dtype=torch.float64, requires_grad=True)
             _, t = coder.decode(rot, trans, boxes, K, s)
             torch.testing.assert_close(t.detach(), torch.tensor([[0.0, 0.0, z]], dtype=torch.float64))
             t[0, 2].backward()
-            # d z / d delta_z = z below the clip, no gradient beyond it (as a clamp)
-            assert trans.grad[0, 2].item() == pytest.approx(0.0 if delta_z > 14 else z, rel=1e-12)
+            # d z / d delta_z = z inside the clamp, no gradient beyond it
+            assert trans.grad[0, 2].item() == pytest.approx(0.0 if abs(delta_z) > 14 else z, rel=1e-12)
 
     def test_analytic_translation_code_off_axis(self):
         # Off-axis RoI: the code is computed in the RoI camera, so a centre on the RoI ray has

@@ -334,6 +334,9 @@ class TestDrawPoses:
         a = draw_poses(_blank(), prediction, objects, K, target=target)
         b = draw_poses(_blank(), as_np(prediction), objects, K.numpy(), target=as_np(target))
         assert torch.equal(a, b)
+        # any integer labels draw (through numpy int64), uint8 ones too
+        small = {**as_np(prediction), "labels": prediction["labels"].numpy().astype(np.uint8)}
+        assert torch.equal(draw_poses(_blank(), small, objects, K.numpy(), target=as_np(target)), b)
 
     def test_score_threshold(self, objects):
         prediction, target = self._dicts()

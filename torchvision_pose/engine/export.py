@@ -263,8 +263,9 @@ def _run_onnx(path: Path, image: Tensor, K: Tensor, notes: list[str]) -> tuple[T
 def example_input(checkpoint: dict[str, Any], objects: ObjectSet, *, image: str | None = None,
                   intrinsics: str | None = None, image_size: tuple[int, int] | None = None) -> tuple[Tensor, Tensor]:
     """An example ``(image, K)`` for tracing and checking an export: the given image file (with
-    ``intrinsics``), else the first image of the checkpoint's validation split when that dataset
-    is on disk, else random noise of ``image_size`` (default: the run's synthetic image size)."""
+    ``intrinsics``), else random noise of ``image_size`` if given, else the first image of the
+    checkpoint's validation split (or, if that cannot be opened, of its training split) when the
+    dataset is on disk, else random noise of the run's synthetic image size."""
     from torchvision_pose.engine.data import synthetic_intrinsics
 
     if image is not None:
@@ -277,12 +278,19 @@ def example_input(checkpoint: dict[str, Any], objects: ObjectSet, *, image: str 
     cfg = checkpoint.get("config") or {}
     if image_size is None:
         root = cfg.get("data") or (str(Path(cfg["output"]) / "data") if cfg.get("output") else None)
-        split = cfg.get("val_split") or cfg.get("split")
-        if root and split and Path(root, split).is_dir() and cfg.get("dataset") in ("bop", "synthetic", "ycbv"):
+        if root and Path(root).is_dir() and cfg.get("dataset") in ("bop", "synthetic", "ycbv"):
             from torchvision_pose.engine.evaluate import open_eval_dataset
 
-            img, target = open_eval_dataset(cfg["dataset"], root, split, objects)[0]
-            return img, target["intrinsics"]
+            # a split is a folder (BOP, synthetic) or an image set / list file (YCB-Video): opening
+            # it is the one test of whether it is there
+            for split in dict.fromkeys(s for s in (cfg.get("val_split"), cfg.get("split")) if s):
+                try:
+                    dataset = open_eval_dataset(cfg["dataset"], root, split, objects)
+                except FileNotFoundError:
+                    continue
+                if len(dataset):
+                    img, target = dataset[0]
+                    return img, target["intrinsics"]
         image_size = tuple(cfg.get("synthetic_size") or (0, 0))  # type: ignore[assignment]
         if not all(image_size):
             raise ValueError("no example image: give --image with --intrinsics, or --image-size W H")

@@ -370,7 +370,7 @@ def check_pose_targets(targets: object, objects: ObjectSet, *, training: bool, n
         objects: the model's object set (for the label range).
         training: whether the model is training.
         num_images: the number of images (one target each).
-        device: the images' device, if given every tensor of the targets must be on it.
+        device: the images' device; if given, every target tensor the model reads must be on it.
 
     Example:
         >>> objects = ObjectSet.from_points([torch.rand(200, 3) * 0.1], names=["a"], num_points=32)
@@ -381,12 +381,14 @@ def check_pose_targets(targets: object, objects: ObjectSet, *, training: bool, n
         raise TypeError(f"targets must be a list of dicts, instead got {type(targets).__name__}")
     if len(targets) != num_images:
         raise ValueError(f"targets must have one entry per image ({num_images}), instead got {len(targets)}")
+    # The tensors the model reads (torchvision's masks and keypoints too); others may be anything.
+    keys = (*_TRAIN_KEYS, "masks", "keypoints") if training else ("intrinsics",)
+    used = [(f"targets[{i}][{k!r}]", t[k]) for i, t in enumerate(targets) if isinstance(t, dict)
+            for k in keys if isinstance(t.get(k), Tensor)]
     if device is not None:
-        for i, t in enumerate(targets):
-            for k, v in (t.items() if isinstance(t, dict) else ()):
-                if isinstance(v, Tensor):
-                    check_device(v, device, f"targets[{i}][{k!r}]")
-    devices = {v.device.type for t in targets if isinstance(t, dict) for v in t.values() if isinstance(v, Tensor)}
+        for name, v in used:
+            check_device(v, device, name)
+    devices = {v.device.type for _, v in used}
     # Under autocast, R^T R would be computed in half precision and valid rotations rejected.
     with contextlib.ExitStack() as stack:
         for device_type in sorted(devices):

@@ -58,11 +58,12 @@ _ROTATION_DIMS = {"quat": 4, "6d": 6}
 # The norm floor of the code normalizations (kornia.geometry.conversions.normalize_quaternion and
 # torch.nn.functional.normalize both default to eps = 1e-12).
 _NORMALIZE_FLOOR = 1e-12
-# Decoding clamps the depth code from above before exp, as torchvision's BoxCoder clamps dw/dh:
-# a diverging head then decodes to a far but finite depth instead of inf (and 0 * inf = NaN)
-# poses. Not torchvision's log(1000 / 16): a depth code is no box ratio, and 62 times the prior
-# is reached by real codes (a loose RoI on a small, far object); a million times the prior (1,000
-# km for the direct codes) is not, so decoding stays the exact inverse of encoding.
+# Decoding clamps the depth code before exp, as torchvision's BoxCoder clamps dw/dh: a diverging
+# head then decodes to a far but finite depth instead of inf (and 0 * inf = NaN) poses, and to a
+# near but non-zero one instead of 0 (a point on the camera centre projects to inf). Not
+# torchvision's log(1000 / 16): a depth code is no box ratio, and 62 times the prior is reached by
+# real codes (a loose RoI on a small, far object); a million times the prior or a millionth of it
+# (1,000 km and 1 um for the direct codes) is not, so decoding stays the exact inverse of encoding.
 _DEPTH_CODE_CLIP = math.log(1e6)
 
 #: The choices of ``parameterization`` of :class:`PoseCoder`: ``"roi"`` (the virtual RoI camera,
@@ -263,9 +264,9 @@ def decode_pose(
     Args:
         rot_code: ``(N, 4)`` quaternions ``(w, x, y, z)`` (any non-zero norm) or ``(N, 6)`` 6D codes,
             matching ``rotation_repr``.
-        trans_code: ``(N, 3)``, ``(delta_x, delta_y, delta_z)``; ``delta_z`` is clamped from
-            above at ``log(1e6)`` before ``exp`` (as torchvision's box coder clamps), so that it
-            cannot overflow.
+        trans_code: ``(N, 3)``, ``(delta_x, delta_y, delta_z)``; ``delta_z`` is clamped to
+            ``[-log(1e6), log(1e6)]`` before ``exp`` (as torchvision's box coder clamps), so that the
+            depth can neither overflow nor vanish.
         boxes: RoIs ``(N, 4)``, ``(x1, y1, x2, y2)`` pixels in ``K``'s frame.
         K: intrinsics ``(3, 3)`` shared by all RoIs, or ``(N, 3, 3)``.
         ref_size: per-RoI reference size ``s_ref`` ``(N,)``, metres.
@@ -297,7 +298,7 @@ def decode_pose(
     delta_x, delta_y, delta_z = trans_code.unbind(-1)
     _, _, rw, rh = _box_centre_size(boxes)
     fx, fy = K[:, 0, 0], K[:, 1, 1]
-    z_r = _depth_prior(K, boxes, ref_size) * torch.exp(delta_z.clamp(max=_DEPTH_CODE_CLIP))
+    z_r = _depth_prior(K, boxes, ref_size) * torch.exp(delta_z.clamp(-_DEPTH_CODE_CLIP, _DEPTH_CODE_CLIP))
     x_r = delta_x * z_r * rw / fx
     y_r = delta_y * z_r * rh / fy
     t_roi = torch.stack([x_r, y_r, z_r], dim=-1)
@@ -384,8 +385,8 @@ def decode_pose_direct(
 
     Args:
         rot_code: ``(N, 4)`` or ``(N, 6)`` codes of ``R_m2c``, matching ``rotation_repr``.
-        trans_code: ``(N, 3)``, ``(delta_u, delta_v, delta_z)``; ``delta_z`` clamped from above as
-            in :func:`decode_pose`.
+        trans_code: ``(N, 3)``, ``(delta_u, delta_v, delta_z)``; ``delta_z`` clamped as in
+            :func:`decode_pose`.
         boxes: RoIs ``(N, 4)``, ``(x1, y1, x2, y2)`` pixels in ``K``'s frame.
         K: intrinsics ``(3, 3)`` shared by all RoIs, or ``(N, 3, 3)``.
         rotation_repr: ``"quat"`` or ``"6d"``.
@@ -410,7 +411,7 @@ def decode_pose_direct(
     delta_u, delta_v, delta_z = trans_code.unbind(-1)
     bx, by, bw, bh = _box_centre_size(boxes)
     x, y = _backproject(K, bx + delta_u * bw, by + delta_v * bh)
-    z = torch.exp(delta_z.clamp(max=_DEPTH_CODE_CLIP))
+    z = torch.exp(delta_z.clamp(-_DEPTH_CODE_CLIP, _DEPTH_CODE_CLIP))
     return R_m2c, torch.stack([x * z, y * z, z], dim=-1)
 
 

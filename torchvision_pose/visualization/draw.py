@@ -575,6 +575,8 @@ def _check_pose_dict(
         raise ValueError(f"{name} must have the keys {required}, instead it lacks {missing}")
     labels = d["labels"] if not isinstance(d["labels"], np.ndarray) else torch.from_numpy(d["labels"])
     labels = check_shape(labels, ("N",), f"{name}['labels']")
+    if not labels.is_floating_point() and labels.dtype != torch.bool:
+        labels = labels.long()  # drawn through numpy int64: any integer type will do
     objects.check_labels(labels, f"{name}['labels']")
     R = _as_float_tensor(d["rotations"], f"{name}['rotations']")
     check_rotations(R, f"{name}['rotations']")
