@@ -11,8 +11,9 @@ Suites (images rendered by ``torchvision_pose.render`` from the built-in demo ob
 Variants, trained with the same data, seed and budget, evaluated with ``PoseEvaluator``:
 
 1. ``box-only``: no learned pose; the constant code per class that fits the training set best
-   (median translation code, chordal-mean rotation), on the full model's detections; the
-   identity-and-zero code is reported beside it (``box_only_zero``);
+   (median translation code, chordal-mean rotation), on the full model's detections (in a report
+   without ``roi_nl`` runs, on those of its stand-in, ``FULL_MODEL_STAND_INS``, which the targets
+   are then checked on); the identity-and-zero code is reported beside it (``box_only_zero``);
 2. ``direct``: egocentric quaternion, image-plane offset and log depth, no RoI camera
    (``pose_parameterization="direct"``), no non-local block;
 3. ``roi``: the paper's RoI-normalized rotation and translation/depth codes, no non-local block;
@@ -72,6 +73,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -127,6 +129,15 @@ ORDER = ("roi_nl", "roi", "direct", "roi_nl_sym", "roi_nl_6d", "roi_nl_scaled", 
          "roi_nl_7x7_all")
 #: The paper's full model (its detector stage is the shared one of a ``shared_detector`` budget).
 FULL_MODEL = "roi_nl"
+#: What stands in for the full model in a report without its runs (its box-only floor, its targets),
+#: in this order: the full model with one change to its head.
+FULL_MODEL_STAND_INS = ("roi_nl_7x7", "roi_nl_wide", "roi_nl_6d", "roi_nl_sym", "roi_nl_scaled")
+
+
+def full_model_of(variants: Iterable[str]) -> str | None:
+    """The variant a report takes as the full model: ``roi_nl``, else the first stand-in it has."""
+    have = set(variants)
+    return next((v for v in (FULL_MODEL, *FULL_MODEL_STAND_INS) if v in have), None)
 DETECTOR_WEIGHTS = "detector_weights.pt"
 
 
@@ -754,18 +765,20 @@ def _metric(metrics: dict[str, Any], key: str) -> float | None:
 
 def _table_rows(results: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
     """The metrics of each table row's runs, in run order: every variant's, and the box-only floors'
-    from the full model's runs; rows in table order."""
+    from the full model's runs (or its stand-in's, ``full_model_of``); rows in table order."""
     rows: dict[str, list[dict[str, Any]]] = {}
+    full = full_model_of(r["variant"] for r in results)
     for r in results:
         rows.setdefault(r["variant"], []).append(r["metrics"])
-        if r["variant"] == FULL_MODEL:
+        if r["variant"] == full:
             rows.setdefault("box-only", []).append(r["box_only"])
             rows.setdefault("box-only (zero code)", []).append(r["box_only_zero"])
     return {name: rows[name] for name in ("box-only", "box-only (zero code)", *ORDER) if name in rows}
 
 
 def aggregate(results: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
-    """Per variant (and the box-only floor, from the full model's runs): mean, spread and values of each metric."""
+    """Per variant (and the box-only floor, from the full model's or its stand-in's runs): mean, spread and
+    values of each metric."""
     out = {}
     for name, metrics in _table_rows(results).items():
         out[name] = {key: _stats([_metric(m, key) for m in metrics]) for key, _, _ in METRICS}
@@ -822,10 +835,11 @@ def target_checks(table: dict[str, dict[str, Any]]) -> list[str]:
     def within_10_deg(v: float) -> str:
         return "met" if v <= 10 else f"missed by {v - 10:.1f} deg"
 
-    full = "roi_nl"
+    full = full_model_of(v for v in table if v in VARIANTS) or FULL_MODEL
+    what = "full model" if full == FULL_MODEL else f"{full} (standing in for the full model, which has no runs here)"
     rot, rot_sym = mean(full, "median_rotation_error_deg"), mean(full, DET_SYM)
     if rot is not None:
-        lines.append(f"- full model median rotation error <= 10 deg: {rot:.1f} deg — {within_10_deg(rot)}"
+        lines.append(f"- {what} median rotation error <= 10 deg: {rot:.1f} deg — {within_10_deg(rot)}"
                      + (f" (symmetry-aware, the symmetric object's turns about its axis not counted: {rot_sym:.1f} "
                         f"deg, {within_10_deg(rot_sym)})" if rot_sym is not None else ""))
     add, floor = mean(full, "auc_add"), mean("box-only", "auc_add")
@@ -858,7 +872,7 @@ def target_checks(table: dict[str, dict[str, Any]]) -> list[str]:
                         if rot_sc is not None and rot_no is not None else ""))
     for extra, what in (("roi_nl_wide", "the wide pose head"), ("roi_nl_7x7", "the 7x7 pooled pose head")):
         row = table.get(extra, {})
-        if row.get("median_rotation_error_deg", {}).get("mean") is None or rot is None:
+        if row.get("median_rotation_error_deg", {}).get("mean") is None or rot is None or full != FULL_MODEL:
             continue
         # An extra runs with the first seeds only, so it is compared with the full model on those.
         n = row["seeds"]
@@ -904,6 +918,7 @@ def write_report(out: Path, results: list[dict[str, Any]], plan: list[tuple[int,
         "budget": args.budget, "budget_settings": BUDGETS[args.budget], "variants": VARIANTS,
         "seeds": args.seeds, "planned_runs": [list(p) for p in plan], "finished_runs": sorted(list(d) for d in done),
         "complete": all(p in done for p in plan), "table": table, "targets": target_checks(table),
+        "full_model": full_model_of(r["variant"] for r in results),
         "per_object": per_object(results), "by_box_size": by_box_size(results), "runs": results,
         "elapsed_seconds_this_invocation": time.perf_counter() - started,
     }
@@ -957,7 +972,10 @@ def _markdown(doc: dict[str, Any]) -> str:
         "## Results", "",
         "Mean ± sample standard deviation over seeds (no ± with one seed). AUCs up to 10 cm (YCB-Video), "
         "ADD-S for the symmetric object in ADD(-S); detections at score >= 0.5, IoU >= 0.5. "
-        "`box-only` is the fitted constant code on the full model's detections. Symmetry-aware rotation errors "
+        "`box-only` is the fitted constant code on the full model's detections"
+        + ("" if doc.get("full_model", FULL_MODEL) == FULL_MODEL else
+           f" (here `{doc['full_model']}`'s: no `{FULL_MODEL}` run is in this report)")
+        + ". Symmetry-aware rotation errors "
         "are the smallest over the object's symmetry transforms (`rotation_error` with `symmetries`): a turn of "
         "the symmetric object about its axis counts as none.", "",
         "| variant | seeds | " + " | ".join(label for _, label, _ in METRICS) + " |",
@@ -1073,12 +1091,13 @@ def _plot(path: Path, results: list[dict[str, Any]]) -> None:
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
+    full = full_model_of(r["variant"] for r in results)
     for i, error in enumerate(("add", "adds")):
         ax = fig.add_subplot(1, panels, i + 1)
         curves: dict[str, list[list[float]]] = {}
         for r in results:
             curves.setdefault(r["variant"], []).append(r["metrics"]["curves"][error])
-            if r["variant"] == "roi_nl":
+            if r["variant"] == full:
                 curves.setdefault("box-only", []).append(r["box_only"]["curves"][error])
         for name, cs in curves.items():
             ax.plot(th, np.mean(cs, axis=0), label=f"{name} ({len(cs)} seed{'s' if len(cs) > 1 else ''})",

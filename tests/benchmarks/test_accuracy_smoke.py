@@ -393,6 +393,24 @@ def test_target_checks_say_met_or_missed_by_how_much():
     assert "ADD-S AUC 73.0 vs 74.0" in small and "on training images" not in small
 
 
+def test_without_full_model_runs_a_stand_in_gives_the_floor_and_meets_the_targets():
+    acc = _load_module()
+    # roi_nl_7x7 stands in for roi_nl (absent): the box-only floors come from its runs
+    results = [_per_object_result("roi", 0, 70.0, 8.0, 40.0), _per_object_result("roi_nl_7x7", 0, 60.0, 9.0, 20.0)]
+    table = acc.per_object(results)
+    assert list(table) == ["box-only", "box-only (zero code)", "roi", "roi_nl_7x7"]
+    assert table["box-only"]["mug"]["rot"]["mean"] == pytest.approx(60.0)  # 3x roi_nl_7x7's 20, not roi's 40
+    assert acc.full_model_of(["roi", "roi_nl_7x7", "roi_nl_wide"]) == "roi_nl_7x7"
+    assert acc.full_model_of(["roi_nl_wide", "roi_nl"]) == "roi_nl" and acc.full_model_of(["roi", "direct"]) is None
+    lines = acc.target_checks({"box-only": {"auc_add": _row(20.0, None, 1)},
+                               "roi_nl_7x7": {"seeds": 1, "median_rotation_error_deg": _row(17.7, None, 1, [17.7]),
+                                              "auc_add": _row(52.9, None, 1, [52.9])}})
+    assert lines[0].startswith("- roi_nl_7x7 (standing in for the full model, which has no runs here) median "
+                               "rotation error <= 10 deg: 17.7 deg — missed by 7.7 deg")
+    assert "52.9 vs 20.0 + 30 — met" in lines[1]
+    assert len(lines) == 2  # and no comparison of the 7x7 head with itself
+
+
 def test_a_variant_adds_its_model_kwargs_to_the_budgets(tmp_path):
     acc = _load_module()
     configs = acc._stage_configs("tabletop", "smoke", 0, "roi_nl_scaled", tmp_path, "cpu")
