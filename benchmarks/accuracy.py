@@ -72,8 +72,8 @@ import math
 import os
 import sys
 import time
-from pathlib import Path
 from collections.abc import Iterable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -132,13 +132,13 @@ FULL_MODEL = "roi_nl"
 #: What stands in for the full model in a report without its runs (its box-only floor, its targets),
 #: in this order: the full model with one change to its head.
 FULL_MODEL_STAND_INS = ("roi_nl_7x7", "roi_nl_wide", "roi_nl_6d", "roi_nl_sym", "roi_nl_scaled")
+DETECTOR_WEIGHTS = "detector_weights.pt"
 
 
 def full_model_of(variants: Iterable[str]) -> str | None:
     """The variant a report takes as the full model: ``roi_nl``, else the first stand-in it has."""
     have = set(variants)
     return next((v for v in (FULL_MODEL, *FULL_MODEL_STAND_INS) if v in have), None)
-DETECTOR_WEIGHTS = "detector_weights.pt"
 
 
 def _recipe_budget(recipe: Any, note: str) -> dict[str, Any]:

@@ -501,8 +501,7 @@ class PoseRCNN(FasterRCNN):
                     "intrinsics are required at inference: pass model(images, intrinsics=K) with K (3, 3) or "
                     "one (3, 3) per image, or targets=[{'intrinsics': K}, ...]; instead got neither"
                 )
-            check_pose_targets(targets, self.objects, training=self.training, num_images=len(images),
-                               device=images[0].device if len(images) else None)
+            check_pose_targets(targets, self.objects, training=self.training, num_images=len(images), device=device)
 
         original_image_sizes: list[tuple[int, int]] = []
         for img in images:
