@@ -269,6 +269,27 @@ BUDGETS.update({
                                                         pose_rois_per_image=16, pose_gt_jitter=4)),
 })
 
+
+def _cpu_long_more_data(note: str, *, train_images: int, detector_iterations: int, pose_iterations: int,
+                        eval_every: int, checkpoint_every: int) -> dict[str, Any]:
+    """``_cpu_long`` on ``train_images`` (the same test scenes: a split's scenes depend on its seed
+    alone), its pose stage checkpointed every ``checkpoint_every`` iterations."""
+    budget = _cpu_long(note, pose_iterations=pose_iterations, eval_every=eval_every,
+                       detector_iterations=detector_iterations, train_images=train_images)
+    budget["stages"][1]["checkpoint_every"] = checkpoint_every
+    return budget
+
+
+# det3x-long's iterations (1,800 detector, 14,700 pose) on four times the training images, with
+# its own detector: det3x-long fits its 1,200 training images to 9 deg and the test images to 18,
+# so whether more data, at the same iterations, is what closes that gap. One cosine schedule per
+# stage where det3x-long restarted one in each.
+BUDGETS["cpu-long-data4x"] = _cpu_long_more_data(
+    "cpu-long-det3x-long's iterations on 4x the training images (4,800): its own shared detector, 1,800 "
+    "iterations, then one pose stage of 14,700 on cached features", train_images=4800, detector_iterations=1800,
+    pose_iterations=14700, eval_every=2100, checkpoint_every=1000)
+
+
 #: Headline metrics, in table order: (key, label, digits).
 METRICS = (
     ("auc_add", "ADD AUC", 1), ("auc_adds", "ADD-S AUC", 1), ("add_or_adds_0.1d", "ADD(-S) 0.1d", 1),
