@@ -45,6 +45,8 @@ A ``continues_runs`` budget trains each variant's finished run of another budget
 last checkpoint, on its data): ``cpu-long-det3x-finetune`` with the whole model trainable, so the
 pose loss reaches the backbone, ``cpu-long-det3x-more``, its control, on the frozen features, and
 ``cpu-long-det3x-long``, 12,000 iterations on the frozen features at the pose stage's peak rate.
+``cpu-long-data4x`` gives det3x-long's iterations (1,800 detector, 14,700 pose) four times the
+training images, with its own detector: whether more data closes the train/test gap.
 ``--runs-from`` takes the finished runs of an earlier results file (its ``runs``) into the work
 folder, so that a report can add seeds or variants to a committed one without training its runs
 again (on another machine, or after the work folder is gone): each imported run is checked against

@@ -533,3 +533,27 @@ def test_a_continuing_budget_needs_the_continued_detector_and_the_same_data(tmp_
                         {**acc.BUDGETS["smoke-long-continued"], "train_images": 9})
     with pytest.raises(ValueError, match="train_images, test_images, image_size must be the same"):
         acc._stage_configs("tabletop", "smoke-long-continued", 0, "roi", tmp_path, "cpu")
+
+
+def test_the_more_data_budget_has_det3x_longs_iterations_on_four_times_the_images(tmp_path):
+    acc = _load_module()
+    data4x, long = acc.BUDGETS["cpu-long-data4x"], acc.BUDGETS["cpu-long"]
+    chain = [acc.BUDGETS[b]["stages"] for b in ("cpu-long", "cpu-long-det3x", "cpu-long-det3x-long")]
+    detector_iterations = chain[0][0]["iterations"] + chain[1][0]["iterations"]
+    pose_iterations = chain[1][1]["iterations"] + chain[2][0]["iterations"]
+    detector, pose = data4x["stages"]
+    assert (detector["iterations"], pose["iterations"]) == (detector_iterations, pose_iterations) == (1800, 14700)
+    assert data4x["train_images"] == 4 * long["train_images"]
+    assert all(data4x[k] == long[k] for k in ("test_images", "image_size", "base"))
+    # The stages are cpu-long's but for their lengths, evaluations and checkpoints.
+    changed = ("iterations", "eval_every", "checkpoint_every")
+    for new, old in zip(data4x["stages"], long["stages"]):
+        assert {k: v for k, v in new.items() if k not in changed} == {k: v for k, v in old.items() if k not in changed}
+    assert pose["iterations"] % pose["eval_every"] == 0 and pose["checkpoint_every"] == 1000
+    # Its own data and detector: none of cpu-long's files are read.
+    det_cfg, pose_cfg = acc._stage_configs("tabletop", "cpu-long-data4x", 0, "roi_nl_7x7", tmp_path, "cpu",
+                                           check_files=False)
+    root = tmp_path / "tabletop" / "cpu-long-data4x"
+    assert Path(det_cfg.data) == Path(pose_cfg.data) == root / "data_seed0"
+    assert det_cfg.synthetic_images == pose_cfg.synthetic_images == 4800 and det_cfg.init is None
+    assert Path(pose_cfg.init) == root / "seed0" / "shared_detector" / acc.DETECTOR_WEIGHTS
