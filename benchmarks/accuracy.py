@@ -470,7 +470,8 @@ def _detection_pr(preds: list[dict[str, torch.Tensor]], targets: list[dict[str, 
         gt_boxes, gt_labels = t["boxes"], t["labels"]
         n_gt += int(gt_labels.numel())
         used = torch.zeros(gt_labels.numel(), dtype=torch.bool)
-        ious = box_iou(boxes, gt_boxes) if boxes.numel() and gt_boxes.numel() else torch.zeros(len(boxes), len(gt_boxes))
+        empty = not (boxes.numel() and gt_boxes.numel())
+        ious = torch.zeros(len(boxes), len(gt_boxes)) if empty else box_iou(boxes, gt_boxes)
         for d in order.tolist():
             ok = (gt_labels == labels[d]) & ~used & (ious[d] >= iou)
             if bool(ok.any()):
@@ -627,7 +628,8 @@ def run_one(suite: str, budget: str, seed: int, variant: str, work: Path, device
         floors[name] = {**_evaluate(baseline, data.val, objects, dev), **_gt_errors(baseline, data, dev)}
     result = {"suite": suite, "budget": budget, "seed": seed, "variant": variant, "code": code,
               "settings": settings,
-              "overrides": VARIANTS[variant], "stages": stages, "wall_seconds_this_invocation": time.perf_counter() - t0,
+              "overrides": VARIANTS[variant], "stages": stages,
+              "wall_seconds_this_invocation": time.perf_counter() - t0,
               "metrics": learned, **floors,
               "constant_codes": {"rot": rot.tolist(), "trans": trans.tolist()}}
     _write_json(result_path, result)
@@ -753,7 +755,8 @@ def _gt_errors(model: torch.nn.Module, data: Any, device: torch.device) -> dict[
     from torchvision_pose.engine.baselines import pose_errors_on_gt_boxes
 
     gt = pose_errors_on_gt_boxes(model, data.val, device)
-    return {"gt_median_rotation_error_deg": gt["median_rotation_error_deg"], GT_SYM: gt["median_rotation_error_sym_deg"],
+    return {"gt_median_rotation_error_deg": gt["median_rotation_error_deg"],
+            GT_SYM: gt["median_rotation_error_sym_deg"],
             GT_PER_OBJECT: gt["per_class"], GT_BY_SIZE: gt["by_box_size"]}
 
 
@@ -871,7 +874,8 @@ def target_checks(table: dict[str, dict[str, Any]]) -> list[str]:
                      + ("met" if add >= floor + 30 else f"missed by {floor + 30 - add:.1f} points"))
     adds = mean(full, "auc_adds")
     if adds is not None:
-        lines.append(f"- ADD-S AUC >= 85: {adds:.1f} — " + ("met" if adds >= 85 else f"missed by {85 - adds:.1f} points"))
+        verdict = "met" if adds >= 85 else f"missed by {85 - adds:.1f} points"
+        lines.append(f"- ADD-S AUC >= 85: {adds:.1f} — {verdict}")
     a_roi, a_dir = table.get("roi", {}).get("auc_add"), table.get("direct", {}).get("auc_add")
     if a_roi and a_dir and a_roi["mean"] is not None and a_dir["mean"] is not None:
         spread = max(s for s in (a_roi["std"], a_dir["std"], 0.0) if s is not None)
@@ -977,7 +981,8 @@ def _stem(suite: str, budget: str) -> str:
 
 def _markdown(doc: dict[str, Any]) -> str:
     git, budget = doc["git"], doc["budget_settings"]
-    status = "complete" if doc["complete"] else f"PARTIAL: {len(doc['finished_runs'])} of {len(doc['planned_runs'])} runs"
+    n_finished, n_planned = len(doc["finished_runs"]), len(doc["planned_runs"])
+    status = "complete" if doc["complete"] else f"PARTIAL: {n_finished} of {n_planned} runs"
     planned = sorted({v for _, v in doc["planned_runs"]}, key=ORDER.index)
     status += f" (planned: {', '.join(planned)}; seeds {', '.join(str(s) for s in doc['seeds'])})"
     missing = [v for v in ORDER if v not in planned]
@@ -985,7 +990,8 @@ def _markdown(doc: dict[str, Any]) -> str:
         status += f"; not run: {', '.join(missing)}"
     lines = [
         "# Accuracy: the ablation on a synthetic suite", "",
-        f"Suite `{doc['suite']}` ({doc['suite_settings']['sampler']} scenes, {doc['suite_settings']['objects']} objects), "
+        f"Suite `{doc['suite']}` ({doc['suite_settings']['sampler']} scenes, "
+        f"{doc['suite_settings']['objects']} objects), "
         f"budget `{doc['budget']}` ({budget['note']}). Status: **{status}**.", "",
         f"Commit `{git['commit']}`" + (" (with uncommitted changes)" if git["dirty"] else "")
         + f" (this report); runs trained at {_run_commits(doc['runs'])}; machine: {_cpu_line(doc['machine'])}, "
