@@ -167,6 +167,75 @@ def test_copies_draw_the_dataset_under_distinct_reproducible_seeds():
     assert not torch.equal(first[0][0], first[2][0])  # image 0, draws 0 and 1
 
 
+def test_the_cache_resizes_as_training_does():
+    # A multi-scale min_size draws a scale per draw (reproducibly, as its seed fixes it), and a
+    # transform that skips resizing in training leaves the image's size, as the live stage would.
+    model = _model(min_size=(64, 128), max_size=192)
+    items = _items()
+    first = cache_pose_features(model, items, copies=8, seed=5)
+    again = cache_pose_features(model, items, copies=8, seed=5)
+    sizes = [tuple(t["image_size"].tolist()) for _, t in first.items]
+    assert sizes == [tuple(t["image_size"].tolist()) for _, t in again.items]
+    assert set(sizes[0::2]) == {(64, 64), (128, 128)} and set(sizes[1::2]) == {(64, 96), (128, 192)}
+    for (_, t), (image, target) in zip(first.items, items * 8):
+        scale = t["image_size"][0].item() / image.shape[-2]
+        torch.testing.assert_close(t["boxes"], target["boxes"] * scale)
+    model = _model(min_size=128, max_size=192)
+    model.transform._skip_resize = True
+    cache = cache_pose_features(model, items)
+    assert [t["image_size"].tolist() for _, t in cache.items] == [[64, 64], [64, 96]]
+    torch.testing.assert_close(cache[1][1]["boxes"], items[1][1]["boxes"])
+    assert model.training and model.transform.training
+
+
+def test_the_cache_keeps_the_levels_in_the_backbones_order():
+    # MultiScaleRoIAlign reads the levels it lists in the feature dict's order (finest first),
+    # whatever order it lists them in: the cache must hand them over in that order too.
+    model = _model(pose_jitter_scale=0.0, pose_jitter_shift=0.0, pose_gt_jitter=1)
+    model.roi_heads.pose_roi_pool.featmap_names = ["3", "1", "2", "0"]
+    items = _items()
+    cache = cache_pose_features(model, items, dtype=torch.float32)
+    assert cache.level_names == ["0", "1", "2", "3"]
+    branch = PoseBranchOnFeatures(model, level_names=cache.level_names)
+    for i, (image, target) in enumerate(items):
+        actual = branch([cache[i][0]], [cache[i][1]])["loss_pose"]
+        torch.testing.assert_close(actual, _live_pose_loss(model, image, target), rtol=1e-5, atol=1e-7)
+
+
+def test_a_cache_larger_than_the_memory_it_may_use_fails_after_the_first_image(monkeypatch):
+    from torchvision_pose.engine import feature_cache
+
+    model = _model()
+    items = _items() + _items()[:1]  # the first image's size, three items
+    item_bytes = cache_pose_features(model, items[:1]).nbytes
+    assert len(cache_pose_features(model, items, max_bytes=3 * item_bytes)) == 3
+    reads = []
+
+    class Counted(torch.utils.data.Dataset):
+        def __len__(self):
+            return len(items)
+
+        def __getitem__(self, i):
+            reads.append(i)
+            return items[i]
+
+    with pytest.raises(MemoryError, match=r"feature_cache: the cache would hold about .* GiB \(.* MiB per image "
+                                          r"and draw x 6 draws\), more than the .* GiB of memory it may use"):
+        cache_pose_features(model, Counted(), copies=2, max_bytes=6 * item_bytes - 1)
+    assert reads == [0]  # nothing computed past the first image
+    # By default: the memory available now, shared by the node's processes.
+    monkeypatch.setattr(feature_cache, "_available_memory", lambda: 4 * item_bytes)
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "1")
+    assert len(cache_pose_features(model, items)) == 3
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "2")
+    with pytest.raises(MemoryError, match="x 3 draws"):
+        cache_pose_features(model, items)
+    monkeypatch.setattr(feature_cache, "_available_memory", lambda: None)  # unknown: not checked
+    assert len(cache_pose_features(model, items)) == 3
+    available = feature_cache._available_memory()
+    assert available is None or available > 0
+
+
 def test_bad_inputs_are_named():
     model = _model()
     with pytest.raises(ValueError, match="copies must be an int >= 1, instead got 0"):
@@ -259,3 +328,19 @@ def test_train_with_feature_cache_trains_only_the_pose_branch_and_resumes(tmp_pa
     assert model.roi_heads.pose_gt_jitter == 4
     summary = json.loads((tmp_path / "straight" / "summary.json").read_text())
     assert summary["step"] == 4
+
+
+def test_epochs_count_passes_over_the_images_not_the_cached_draws(tmp_path, tmp_path_factory):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from tiny import data_dir, one_thread, tiny_run
+
+    from torchvision_pose.engine.run import train
+
+    init = tiny_run(tmp_path_factory) / "checkpoint.pt"
+    with one_thread():
+        # 8 images, batch 2, 2 draws each: one epoch is 4 steps, not the 8 of a pass over the draws.
+        result = train(_pose_stage(tmp_path, init, data_dir(tmp_path_factory), "epoch", None, epochs=1))
+    assert result.step == 4

@@ -141,7 +141,8 @@ class TrainConfig:
                                         metavar="NORM", group="optim")
     batch_size: int = _opt(2, "images per optimizer step and process (the global batch is "
                            "batch_size x processes)", metavar="N", group="optim")
-    epochs: int | None = _opt(None, "training length in epochs (one of --epochs, --iterations)",
+    epochs: int | None = _opt(None, "training length in epochs, passes over the training images (with "
+                              "--feature-cache N too, not over its N draws of each; one of --epochs, --iterations)",
                               metavar="N", group="optim")
     iterations: int | None = _opt(None, "training length in optimizer iterations (default: 12 epochs)",
                                   metavar="N", group="optim")

@@ -5,14 +5,16 @@ every step recomputes the same features of the same images, and on a CPU that is
 step. :func:`cache_pose_features` computes them once: per training image (and per augmented
 draw, ``copies``), the FPN levels the pose pooler reads (``roi_heads.pose_roi_pool``'s
 ``featmap_names``), flattened into one float16 tensor, with the targets in the resized image's
-frame. :class:`PoseBranchOnFeatures` is the model :func:`~torchvision_pose.engine.trainer.fit`
+frame. The image is resized as in training (a multi-scale ``min_size`` draws one scale per draw). :class:`PoseBranchOnFeatures` is the model :func:`~torchvision_pose.engine.trainer.fit`
 then trains: it pools jittered ground-truth boxes (``pose_gt_jitter`` copies per box; the box
 branch's proposals are not computed) from the cached levels and returns the pose loss.
 
 What changes against the uncached stage: the pose RoIs are jittered ground truth only (no RPN
 proposals), and each image is seen with ``copies`` fixed augmentations instead of a new one per
 step. Memory: ``C * sum(h_l * w_l) * 2`` bytes per image and copy, e.g. 0.5 MB for a 64-channel
-FPN at 256x192 and 13 MB for the default 256 channels at 640x480 (:attr:`FeatureCache.nbytes`).
+FPN at 256x192 and 13 MB for the default 256 channels at 640x480 (:attr:`FeatureCache.nbytes`);
+the whole cache is in host memory (in each process of a distributed run), so
+:func:`cache_pose_features` checks it against the memory available after the first image.
 
 Example:
     >>> from torchvision_pose.models import posercnn_resnet18_fpn
@@ -31,6 +33,7 @@ Example:
 
 from __future__ import annotations
 
+import os
 import sys
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
@@ -88,7 +91,7 @@ def _pose_pooler(model: nn.Module) -> Any:
 @torch.no_grad()
 def cache_pose_features(model: nn.Module, dataset: Any, *, copies: int = 1, seed: int = 0,
                         device: torch.device | str | None = None, dtype: torch.dtype = torch.float16,
-                        progress: bool = False) -> FeatureCache:
+                        progress: bool = False, max_bytes: int | None = None) -> FeatureCache:
     """Run the frozen part of ``model`` once over ``dataset`` and keep what the pose branch needs.
 
     Args:
@@ -103,16 +106,28 @@ def cache_pose_features(model: nn.Module, dataset: Any, *, copies: int = 1, seed
         dtype: storage dtype of the features (float16 halves the memory; the pose branch computes
             in float32).
         progress: print a line every 10 % of the images.
+        max_bytes: the most the cache may hold; after the first image its size is estimated as
+            that image's times the number of items, and a larger one raises ``MemoryError`` before
+            the rest is computed. Default: the host memory available now (``MemAvailable``),
+            shared by the node's processes (torchrun's ``LOCAL_WORLD_SIZE``); none where unknown.
 
     Returns:
         the :class:`FeatureCache`.
+
+    Raises:
+        MemoryError: the estimated cache is over ``max_bytes``.
     """
     if isinstance(copies, bool) or not isinstance(copies, int) or copies < 1:
         raise ValueError(f"copies must be an int >= 1, instead got {copies!r}")
     names = list(_pose_pooler(model).featmap_names)
     device = torch.device(device) if device is not None else next(model.parameters()).device
+    if max_bytes is None:
+        max_bytes = _available_memory()
+        if max_bytes is not None:
+            max_bytes //= max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
     was_training = model.training
     model.eval()
+    model.transform.train()  # resized as in training; the backbone runs in eval mode
     items: list[tuple[Tensor, dict[str, Tensor]]] = []
     channels = 0
     n = len(dataset)
@@ -122,12 +137,12 @@ def cache_pose_features(model: nn.Module, dataset: Any, *, copies: int = 1, seed
             for i in range(n):
                 with seeded(((seed * 1_000_003 + c) * 1_000_003 + i) % (1 << 31)):
                     image, target = dataset[i]
-                missing = [k for k in POSE_TARGET_KEYS if k not in target]
-                if missing:
-                    raise ValueError(f"dataset item {i}: the target lacks {missing} (the pose loss needs "
-                                     f"{list(POSE_TARGET_KEYS)}), instead it has {sorted(target)}")
-                target = {k: target[k].to(device) for k in POSE_TARGET_KEYS}
-                images, (resized,) = model.transform([image.to(device)], [target])
+                    missing = [k for k in POSE_TARGET_KEYS if k not in target]
+                    if missing:
+                        raise ValueError(f"dataset item {i}: the target lacks {missing} (the pose loss needs "
+                                         f"{list(POSE_TARGET_KEYS)}), instead it has {sorted(target)}")
+                    target = {k: target[k].to(device) for k in POSE_TARGET_KEYS}
+                    images, (resized,) = model.transform([image.to(device)], [target])  # its scale is drawn
                 features = model.backbone(images.tensors)
                 if isinstance(features, Tensor):
                     features = OrderedDict([("0", features)])
@@ -140,6 +155,8 @@ def cache_pose_features(model: nn.Module, dataset: Any, *, copies: int = 1, seed
                 entry["image_size"] = torch.tensor(images.image_sizes[0], dtype=torch.int64)
                 entry["feature_shapes"] = torch.tensor([list(lv.shape[-2:]) for lv in levels], dtype=torch.int64)
                 items.append((flat, entry))
+                if len(items) == 1 and max_bytes is not None:
+                    _check_size(flat.numel() * flat.element_size(), total, max_bytes)
                 done = len(items)
                 if progress and (done == total or done % max(1, total // 10) == 0):
                     print(f"feature cache: {done}/{total} images", file=sys.stderr, flush=True)
@@ -148,10 +165,37 @@ def cache_pose_features(model: nn.Module, dataset: Any, *, copies: int = 1, seed
     return FeatureCache(items, names, channels)
 
 
+def _available_memory() -> int | None:
+    """Bytes of host memory available now (Linux's ``MemAvailable``, else the free pages), or
+    ``None`` where neither is known."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def _check_size(item_bytes: int, items: int, max_bytes: int) -> None:
+    need = item_bytes * items
+    if need > max_bytes:
+        raise MemoryError(
+            f"feature_cache: the cache would hold about {need / 2**30:.1f} GiB ({item_bytes / 2**20:.2f} MiB per "
+            f"image and draw x {items} draws), more than the {max_bytes / 2**30:.1f} GiB of memory it may use: lower "
+            f"min_size/max_size or fpn_out_channels, use fewer images or copies (feature_cache), or train the "
+            f"pose stage without a cache")
+
+
 def _present_levels(names: Sequence[str], features: Mapping[str, Tensor]) -> list[str]:
-    """The pooler's levels that the backbone returns, as the pooler reads them (torchvision's
-    MobileNetV3-FPN lists ``"0"``-``"3"`` and returns ``"0"``, ``"1"`` and ``"pool"``)."""
-    present = [n for n in names if n in features]
+    """The pooler's levels that the backbone returns, in the backbone's order, as
+    ``MultiScaleRoIAlign`` reads them (torchvision's MobileNetV3-FPN lists ``"0"``-``"3"`` and
+    returns ``"0"``, ``"1"`` and ``"pool"``)."""
+    present = [n for n in features if n in names]
     if not present:
         raise ValueError(f"the backbone returns none of the pose pooler's levels {list(names)}, instead it returns "
                          f"{list(features)}")

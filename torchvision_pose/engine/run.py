@@ -299,7 +299,10 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
 
     sampler = EpochSampler(len(train_set), batch_size=cfg.batch_size, seed=cfg.seed, rank=dist.rank,  # type: ignore[arg-type]
                            world_size=dist.world_size)
-    total_steps = cfg.iterations or (cfg.epochs or DEFAULT_EPOCHS) * sampler.batches_per_epoch
+    # An epoch is a pass over the training images, with a feature cache too (not over its draws).
+    per_epoch = EpochSampler(len(data.train), batch_size=cfg.batch_size,  # type: ignore[arg-type]
+                             world_size=dist.world_size).batches_per_epoch
+    total_steps = cfg.iterations or (cfg.epochs or DEFAULT_EPOCHS) * per_epoch
     optimizer = build_optimizer(model.parameters(), name=cfg.optimizer, lr=cfg.lr, momentum=cfg.momentum,
                                 weight_decay=cfg.weight_decay)
     scheduler = build_lr_scheduler(optimizer, total_steps=total_steps, schedule=cfg.lr_schedule,
