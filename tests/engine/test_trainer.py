@@ -116,6 +116,22 @@ def test_resume_matches_an_uninterrupted_run(tmp_path):
         assert torch.equal(v, reference[k]), k
 
 
+def test_a_resumed_runs_checkpoints_keep_the_last_evaluation_until_the_next(tmp_path):
+    def run(start_step, metrics=None):
+        model, opt, sched, sampler, loader = _setup(total=8)
+        held = {}
+        fit(model, opt, sched, loader, sampler, total_steps=8, start_step=start_step, eval_every=4,
+            on_evaluate=lambda step: {"step": float(step)}, checkpoint_every=1,
+            on_checkpoint=lambda step, result: held.update({step: dict(result.metrics)}), progress=False,
+            metrics=metrics)
+        return held
+
+    full = run(0)
+    assert full[3] == {} and full[5] == full[7] == {"step": 4.0} and full[8] == {"step": 8.0}
+    resumed = run(5, metrics=full[5])  # what the checkpoint at step 5 holds
+    assert {s: resumed[s] for s in (6, 7, 8)} == {s: full[s] for s in (6, 7, 8)}
+
+
 def test_nonfinite_loss_stops_naming_the_term(tmp_path):
     model, opt, sched, sampler, loader = _setup(nan_at=2)
     with pytest.raises(NonFiniteLossError) as e:

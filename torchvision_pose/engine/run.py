@@ -369,6 +369,7 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
             device=dist.device, dist=dist, scaler=scaler, amp_dtype=amp_dtype, clip_grad_norm=cfg.clip_grad_norm,
             log=log, log_every=cfg.log_every, checkpoint_every=cfg.checkpoint_every, on_checkpoint=on_checkpoint,
             eval_every=cfg.eval_every, on_evaluate=on_evaluate, diagnostic_dir=output, progress=cfg.progress,
+            metrics=resume.get("metrics") if resume is not None else None,
         )
     finally:
         log.close()

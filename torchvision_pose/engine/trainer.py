@@ -336,6 +336,7 @@ def fit(
     on_evaluate: Callable[[int], dict[str, float]] | None = None,
     diagnostic_dir: str | os.PathLike | None = None,
     progress: bool = True,
+    metrics: Mapping[str, float] | None = None,
 ) -> FitResult:
     """Train from ``start_step`` to ``total_steps`` optimizer steps.
 
@@ -346,7 +347,8 @@ def fit(
     ``on_evaluate(step)`` runs every ``eval_every`` steps and at the end (all ranks; returns
     scalar metrics); ``on_checkpoint(step, result)`` (``result`` the :class:`FitResult` so far: last
     losses, last metrics, step times) runs every ``checkpoint_every`` steps and at
-    the end (all ranks; it writes on rank 0).
+    the end (all ranks; it writes on rank 0). ``metrics``: a resumed run's last evaluation, the
+    result's metrics until the next one (as an uninterrupted run's checkpoints hold it).
 
     Raises:
         NonFiniteLossError: a loss term became NaN/inf; the rank(s) where it did saved the batch
@@ -356,7 +358,7 @@ def fit(
         raise ValueError(f"total_steps must be >= 1, instead got {total_steps}")
     per_epoch = sampler.batches_per_epoch
     step = start_step
-    result = FitResult(step=step)
+    result = FitResult(step=step, metrics=dict(metrics or {}))
     bar = ProgressBar(total_steps, initial=min(step, total_steps), enabled=progress and dist.is_main,
                       echo=dist.is_main)
     global_batch = sampler.batch_size * dist.world_size
