@@ -183,6 +183,19 @@ def test_rng_state_round_trip_through_a_file(tmp_path):
     assert torch.equal(got[0], expected[0]) and np.array_equal(got[1], expected[1]) and got[2] == expected[2]
 
 
+def test_cuda_rng_states_are_restored_only_onto_as_many_devices_and_a_mismatch_warns(monkeypatch):
+    restored = []
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "set_rng_state_all", restored.append)
+    state = {**capture_rng_state(), "cuda": [torch.zeros(4, dtype=torch.uint8)] * 2}
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    restore_rng_state(state)
+    assert restored == [state["cuda"]]
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    with pytest.warns(RuntimeWarning, match="RNG states of 2 CUDA devices, this process sees 1"):
+        restore_rng_state(state)
+    assert len(restored) == 1
+
 def test_make_checkpoint_rejects_non_plain_config():
     with pytest.raises(TypeError, match=r"config\['f'\] must hold only tensors and plain types"):
         make_checkpoint(torch.nn.Linear(1, 1), builder="x", builder_kwargs={}, objects=_objects(),

@@ -30,6 +30,7 @@ import errno
 import os
 import pickle
 import random
+import warnings
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -428,3 +429,7 @@ def restore_rng_state(state: Mapping[str, Any]) -> None:
         cuda = state["cuda"]
         if len(cuda) == torch.cuda.device_count():
             torch.cuda.set_rng_state_all(cuda)
+        else:
+            warnings.warn(f"the checkpoint holds the RNG states of {len(cuda)} CUDA devices, this process sees "
+                          f"{torch.cuda.device_count()}: the CUDA random streams restart, so results will differ "
+                          f"from an uninterrupted run", RuntimeWarning, stacklevel=2)
