@@ -138,6 +138,18 @@ class TestTabletop:
         assert 20 - 1e-6 <= min(elevations) and max(elevations) <= 70 + 1e-6
         assert max(elevations) - min(elevations) > 25  # the range is used
 
+    def test_a_camera_straight_above_the_table_is_a_rotation(self, demo, K_small):
+        # At 90 deg the optical axis is the world's up axis, which the look-at frame crosses with.
+        _, objects = demo
+        rng = np.random.default_rng(2)
+        for _ in range(5):
+            s = sample_tabletop_scene(rng, objects, K_small, W, H, num_objects=2, elevation_deg=(90, 90))
+            assert np.isfinite(s.R_w2c).all() and np.isfinite(s.t_w2c).all()
+            np.testing.assert_allclose(s.R_w2c @ s.R_w2c.T, np.eye(3), atol=1e-12)
+            assert np.linalg.det(s.R_w2c) == pytest.approx(1.0)
+            np.testing.assert_allclose(s.R_w2c[2], [0.0, 0.0, -1.0], atol=1e-12)  # looking down
+            assert np.isfinite(s.R_m2c).all()
+
     def test_objects_in_view_and_vary(self, demo, K_small):
         _, objects = demo
         rng = np.random.default_rng(2)

@@ -2,6 +2,7 @@ import json
 import math
 import os
 import shutil
+import warnings
 from pathlib import Path
 
 import cv2
@@ -218,6 +219,44 @@ class TestDeterminismAndResume:
         # the same camera and objects: a second split is welcome, and the first one still loads
         r = generate_bop_dataset(copy, demo_meshes(), **{**SETTINGS, "num_images": 1, "split": "val", "seed": 5})
         assert r.num_rendered == 1 and (copy / "camera.json").read_bytes() == camera
+
+    def test_a_split_that_would_repeat_another_splits_images_is_refused(self, dataset, tmp_path):
+        # Image n is drawn from (seed, n) alone: a val split with the train split's seed would be
+        # its first images again, validation leaking into training.
+        root, _ = dataset
+        copy = tmp_path / "ds"
+        shutil.copytree(root, copy)
+        with pytest.raises(ValueError, match=r"holds a 'train_pbr' split drawn with seed 3 and the same sampler, "
+                                             r"options and objects: split 'val' would repeat its images"):
+            generate_bop_dataset(copy, demo_meshes(), **{**SETTINGS, "num_images": 1, "split": "val"})
+        assert not (copy / "val").exists()
+        r = generate_bop_dataset(copy, demo_meshes(), **{**SETTINGS, "num_images": 1, "split": "val",
+                                                        "objects_per_image": (1, 1)})
+        assert r.num_rendered == 1  # other draws: welcome
+
+    def test_regenerating_removes_the_old_image_files(self, dataset, tmp_path):
+        # png and jpg of one image id side by side: a reader taking the png would pair the old
+        # image with the new annotations.
+        root, _ = dataset
+        copy = tmp_path / "ds"
+        shutil.copytree(root, copy)
+        generate_bop_dataset(copy, demo_meshes(), resume=False, **{**SETTINGS, "image_format": "jpg"})
+        rgb = sorted(p.name for p in (copy / "train_pbr" / "000000" / "rgb").iterdir())
+        assert rgb == [f"{i:06d}.jpg" for i in range(NUM)]
+
+    def test_depth_beyond_the_png_range_warns_only_where_it_drops_object_pixels(self):
+        from torchvision_pose.render.synth import _depth_png_units
+
+        depth = np.array([[0.5, 7.0], [0.0, 6.0]], np.float32)  # 7 m: beyond 6553.5 mm at depth_scale 0.1
+        table_only = np.array([[1, 0], [0, 0]], np.int32)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            units = _depth_png_units(depth, table_only, 0.1)
+        np.testing.assert_array_equal(units, [[5000, 0], [0, 60000]])
+        with pytest.warns(RuntimeWarning, match=r"the depth of 1 object pixels is beyond the depth PNG's range "
+                                                r"\(6553.50 mm at depth_scale 0.1\)"):
+            units = _depth_png_units(depth, np.array([[1, 2], [0, 0]], np.int32), 0.1)
+        assert units[0, 1] == 0
 
     def test_seed_changes_output(self, dataset, tmp_path):
         root, _ = dataset

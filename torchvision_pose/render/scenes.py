@@ -168,6 +168,8 @@ def _look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> tuple[np.nd
     z = target - eye
     z = z / np.linalg.norm(z)
     x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-9:  # looking along `up` (straight down): any horizontal x will do
+        x = np.cross(z, np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0]))
     x = x / np.linalg.norm(x)
     y = np.cross(z, x)
     R_w2c = np.stack([x, y, z])

@@ -73,6 +73,7 @@ __all__ = ["generate_bop_dataset", "SynthResult"]
 # composed (5729846).
 _FORMAT_VERSION = 2
 _PARTS = ".tvpose_parts"  # per-image records, inside each scene folder until merged
+_IMAGE_DIRS = ("rgb", "depth", "mask", "mask_visib")  # a scene folder's image files, all written here
 _FLUSH_EVERY = 200  # merge records into the scene JSON files this often
 
 
@@ -212,6 +213,23 @@ class _ImageWriter:
         self.renderer.close()
 
 
+def _depth_png_units(depth_m: np.ndarray, instance: np.ndarray, depth_scale: float) -> np.ndarray:
+    """Depth in the PNG's units (``depth_scale`` mm each), 0 beyond its 16 bits (no measurement,
+    as a sensor's). Warns where that drops object pixels: the far edge of a tabletop scene's
+    table is often beyond the default range, and a missing table measurement changes nothing
+    (visibility and ``px_count_valid`` read the depth under the objects only)."""
+    units = np.rint(depth_m * np.float32(1000.0 / depth_scale))
+    beyond = units > 65535
+    if beyond.any():
+        on_objects = int((beyond & (instance > 0)).sum())
+        if on_objects:
+            warnings.warn(f"the depth of {on_objects} object pixels is beyond the depth PNG's range "
+                          f"({65535 * depth_scale:.2f} mm at depth_scale {depth_scale:g}) and is written as 0 (no "
+                          f"measurement, as a sensor's); a larger depth_scale keeps it", RuntimeWarning, stacklevel=3)
+        units[beyond] = 0
+    return units
+
+
 def _write_image_files(
     scene_dir: Path, im_id: int, scene, out, obj_ids: Sequence[int], *, ray_norm: np.ndarray,
     depth_scale: float, visib_delta: float, image_ext: str = ".png", pool: ThreadPoolExecutor | None = None,
@@ -237,7 +255,7 @@ def _write_image_files(
         ``{"scene_gt": [...], "scene_camera": {...}, "scene_gt_info": [...]}`` for this image.
     """
     W, H = scene.width, scene.height
-    for sub in ("rgb", "depth", "mask", "mask_visib"):
+    for sub in _IMAGE_DIRS:
         (scene_dir / sub).mkdir(parents=True, exist_ok=True)
     wait = jobs is None
     jobs = [] if jobs is None else jobs
@@ -250,13 +268,7 @@ def _write_image_files(
 
     jpeg = [cv2.IMWRITE_JPEG_QUALITY, 95] if image_ext == ".jpg" else []
     write(scene_dir / "rgb" / f"{im_id:06d}{image_ext}", cv2.cvtColor(out.rgb, cv2.COLOR_RGB2BGR), jpeg)
-    depth_units = np.rint(out.depth_m * np.float32(1000.0 / depth_scale))
-    beyond = depth_units > 65535
-    if beyond.any():
-        warnings.warn(f"depth beyond the depth PNG's range ({65535 * depth_scale:.2f} mm at depth_scale "
-                      f"{depth_scale:g}) is written as 0 (no measurement, as a sensor's); a larger depth_scale "
-                      f"keeps it", RuntimeWarning, stacklevel=2)
-        depth_units[beyond] = 0
+    depth_units = _depth_png_units(out.depth_m, out.instance, depth_scale)
     write(scene_dir / "depth" / f"{im_id:06d}.png", depth_units.astype(np.uint16))
 
     # Visibility is computed from the depth as the file holds it (quantized, 0 beyond the range),
@@ -556,9 +568,15 @@ def _mp_context():
 _SHARED_SETTINGS = ("K", "width", "height", "depth_scale", "objects")
 
 
+#: What draws the images: two splits that agree on these and on the camera and objects hold the
+#: same scenes (in other backgrounds at most).
+_DRAW_SETTINGS = ("seed", "sampler", "sampler_options", "objects_per_image")
+
+
 def _check_other_splits(root: Path, split: str, cfg: dict) -> None:
-    """Refuse a split whose camera or objects differ from another split's in ``root``: a BOP
-    dataset has one ``camera.json`` and one ``models/``, which writing this split would replace."""
+    """Refuse a split whose camera or objects differ from another split's in ``root`` (a BOP
+    dataset has one ``camera.json`` and one ``models/``, which writing this split would replace),
+    or that would repeat another split's images (image ``n`` is drawn from ``(seed, n)`` alone)."""
     for path in sorted(root.glob("tvpose_synth_*.json")):
         other = _read_json(path)
         if other.get("split") in (None, split):
@@ -573,6 +591,12 @@ def _check_other_splits(root: Path, split: str, cfg: dict) -> None:
                 f"{root} holds a '{other['split']}' split rendered with another camera or object set ({detail}); "
                 f"the splits of a dataset share its camera.json and models/, so render split '{split}' with the "
                 "same camera and objects, or into another out_dir"
+            )
+        if all(other.get(k) == cfg[k] for k in _DRAW_SETTINGS):  # the camera and objects are the same too
+            raise ValueError(
+                f"{root} holds a '{other['split']}' split drawn with seed {cfg['seed']} and the same sampler, "
+                f"options and objects: split '{split}' would repeat its images (image n of a split is drawn from "
+                f"the seed and n alone), so give it another seed (tvpose synth --seed)"
             )
 
 
@@ -732,10 +756,13 @@ def generate_bop_dataset(
                     "or another out_dir"
                 )
         else:
+            # The image folders go too: an image of another extension left there (png before jpg)
+            # would be read with the new annotations.
             for scene_dir in split_dir.glob("[0-9]*"):
                 for name in ("scene_gt.json", "scene_camera.json", "scene_gt_info.json"):
                     (scene_dir / name).unlink(missing_ok=True)
-                shutil.rmtree(scene_dir / _PARTS, ignore_errors=True)
+                for name in (_PARTS, *_IMAGE_DIRS):
+                    shutil.rmtree(scene_dir / name, ignore_errors=True)
     elif split_dir.exists() and any(split_dir.iterdir()):
         raise FileExistsError(
             f"{split_dir} exists and was not written by tvpose synth (no {manifest_path.name}); choose another out_dir"
