@@ -31,6 +31,9 @@ Variants, trained with the same data, seed and budget, evaluated with ``PoseEval
    of PANet's adaptive feature pooling) instead of the one level its size picks (the finest, for
    every object of the CPU budgets' 256x192 images): whether the coarser levels' features carry
    the rotation the finest one lacks; run with every seed, paired with ``roi_nl_7x7``.
+10. ``roi_7x7`` and ``roi_nl_7x7_6d``, not in the paper: ``roi`` and ``roi_nl_6d`` on 7x7 RoIs,
+    the non-local block's and the 6D output's effect on the cheaper head, at the budgets only it
+    reaches here (``roi_7x7`` with every seed, paired with ``roi_nl_7x7``).
 
 The schedule of a budget (``BUDGETS``) is staged as the demo's: detector and pose head jointly,
 then the pose head alone on many jittered ground-truth RoIs (``docs/training.md``). Each run lives
@@ -122,13 +125,17 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # images on the finest level: whether coarser features are what rotation lacks. Pose branch
     # only, so it starts from the same detector weights as every other variant.
     "roi_nl_7x7_all": {"non_local": True, "model_kwargs": {"pose_roi_output_size": 7, "pose_roi_all_levels": True}},
+    # Not in the paper: roi and roi_nl_6d on 7x7 RoIs, to measure the non-local block and the 6D
+    # output at the budgets only the cheaper head reaches here (its pose step is 4x cheaper).
+    "roi_7x7": {"non_local": False, "model_kwargs": {"pose_roi_output_size": 7}},
+    "roi_nl_7x7_6d": {"non_local": True, "rotation": "6d", "model_kwargs": {"pose_roi_output_size": 7}},
 }
 #: Variants run with every seed (the comparison the targets ask a spread for); the others run
 #: with the first seed only.
-SEEDED_VARIANTS = ("direct", "roi", "roi_nl", "roi_nl_scaled", "roi_nl_7x7", "roi_nl_7x7_all")
+SEEDED_VARIANTS = ("direct", "roi", "roi_nl", "roi_nl_scaled", "roi_nl_7x7", "roi_nl_7x7_all", "roi_7x7")
 #: Run order within a seed: the comparison first.
 ORDER = ("roi_nl", "roi", "direct", "roi_nl_sym", "roi_nl_6d", "roi_nl_scaled", "roi_nl_wide", "roi_nl_7x7",
-         "roi_nl_7x7_all")
+         "roi_nl_7x7_all", "roi_7x7", "roi_nl_7x7_6d")
 #: The paper's full model (its detector stage is the shared one of a ``shared_detector`` budget).
 FULL_MODEL = "roi_nl"
 #: What stands in for the full model in a report without its runs (its box-only floor, its targets),
@@ -888,6 +895,13 @@ def target_checks(table: dict[str, dict[str, Any]]) -> list[str]:
     if a_nl and a_no and a_nl["mean"] is not None and a_no["mean"] is not None:
         lines.append(f"- non-local block effect on ADD AUC: {a_nl['mean'] - a_no['mean']:+.1f} points "
                      f"(roi_nl {_fmt(a_nl, 1)}, roi {_fmt(a_no, 1)}; the paper: +3.6)")
+    a_nl7, a_no7 = table.get("roi_nl_7x7", {}).get("auc_add"), table.get("roi_7x7", {}).get("auc_add")
+    if a_nl7 and a_no7 and a_nl7["mean"] is not None and a_no7["mean"] is not None:
+        rot_nl7, rot_no7 = mean("roi_nl_7x7", "median_rotation_error_deg"), mean("roi_7x7", "median_rotation_error_deg")
+        lines.append(f"- non-local block effect on the 7x7 head (not in the paper) on ADD AUC: "
+                     f"{a_nl7['mean'] - a_no7['mean']:+.1f} points (roi_nl_7x7 {_fmt(a_nl7, 1)}, roi_7x7 "
+                     f"{_fmt(a_no7, 1)})" + (f"; median rotation error {rot_nl7:.1f} deg vs {rot_no7:.1f}"
+                                             if rot_nl7 is not None and rot_no7 is not None else ""))
     a_sc = table.get("roi_nl_scaled", {}).get("auc_add")
     if a_sc and a_no and a_sc["mean"] is not None and a_no["mean"] is not None:
         rot_sc, rot_no = mean("roi_nl_scaled", "median_rotation_error_deg"), mean("roi", "median_rotation_error_deg")

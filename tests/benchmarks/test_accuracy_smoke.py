@@ -307,8 +307,8 @@ def test_plan_runs_the_comparison_with_every_seed_and_extras_once():
     plan = acc.planned_runs([0, 1], list(acc.VARIANTS))
     assert plan == [(0, "roi_nl"), (0, "roi"), (0, "direct"), (0, "roi_nl_sym"), (0, "roi_nl_6d"),
                     (0, "roi_nl_scaled"), (0, "roi_nl_wide"), (0, "roi_nl_7x7"), (0, "roi_nl_7x7_all"),
-                    (1, "roi_nl"), (1, "roi"),
-                    (1, "direct"), (1, "roi_nl_scaled"), (1, "roi_nl_7x7"), (1, "roi_nl_7x7_all")]
+                    (0, "roi_7x7"), (0, "roi_nl_7x7_6d"), (1, "roi_nl"), (1, "roi"),
+                    (1, "direct"), (1, "roi_nl_scaled"), (1, "roi_nl_7x7"), (1, "roi_nl_7x7_all"), (1, "roi_7x7")]
     assert acc.planned_runs([3], ["direct"]) == [(3, "direct")]
 
 
@@ -409,6 +409,14 @@ def test_without_full_model_runs_a_stand_in_gives_the_floor_and_meets_the_target
                                "rotation error <= 10 deg: 17.7 deg — missed by 7.7 deg")
     assert "52.9 vs 20.0 + 30 — met" in lines[1]
     assert len(lines) == 2  # and no comparison of the 7x7 head with itself
+    # its pair without the non-local block gives the block's effect on the 7x7 head
+    lines = acc.target_checks({"box-only": {"auc_add": _row(20.0, None, 1)},
+                               "roi_nl_7x7": {"seeds": 1, "median_rotation_error_deg": _row(17.7, None, 1, [17.7]),
+                                              "auc_add": _row(52.9, None, 1, [52.9])},
+                               "roi_7x7": {"seeds": 1, "median_rotation_error_deg": _row(19.0, None, 1, [19.0]),
+                                           "auc_add": _row(50.4, None, 1, [50.4])}})
+    assert lines[2] == ("- non-local block effect on the 7x7 head (not in the paper) on ADD AUC: +2.5 points "
+                        "(roi_nl_7x7 52.9, roi_7x7 50.4); median rotation error 17.7 deg vs 19.0")
 
 
 def test_a_variant_adds_its_model_kwargs_to_the_budgets(tmp_path):
