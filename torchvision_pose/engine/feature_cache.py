@@ -5,7 +5,8 @@ every step recomputes the same features of the same images, and on a CPU that is
 step. :func:`cache_pose_features` computes them once: per training image (and per augmented
 draw, ``copies``), the FPN levels the pose pooler reads (``roi_heads.pose_roi_pool``'s
 ``featmap_names``), flattened into one float16 tensor, with the targets in the resized image's
-frame. The image is resized as in training (a multi-scale ``min_size`` draws one scale per draw). :class:`PoseBranchOnFeatures` is the model :func:`~torchvision_pose.engine.trainer.fit`
+frame. The image is resized as in training (a multi-scale ``min_size`` draws one scale per
+draw). :class:`PoseBranchOnFeatures` is the model :func:`~torchvision_pose.engine.trainer.fit`
 then trains: it pools jittered ground-truth boxes (``pose_gt_jitter`` copies per box; the box
 branch's proposals are not computed) from the cached levels and returns the pose loss.
 
