@@ -49,7 +49,8 @@ last checkpoint, on its data): ``cpu-long-det3x-finetune`` with the whole model 
 pose loss reaches the backbone, ``cpu-long-det3x-more``, its control, on the frozen features, and
 ``cpu-long-det3x-long``, 12,000 iterations on the frozen features at the pose stage's peak rate.
 ``cpu-long-data4x`` gives det3x-long's iterations (1,800 detector, 14,700 pose) four times the
-training images, with its own detector: whether more data closes the train/test gap.
+training images, with its own detector: whether more data closes the train/test gap;
+``cpu-long-data4x-long`` continues each of its runs for 14,700 iterations more, as det3x-long did.
 ``--runs-from`` takes the finished runs of an earlier results file (its ``runs``) into the work
 folder, so that a report can add seeds or variants to a committed one without training its runs
 again (on another machine, or after the work folder is gone): each imported run is checked against
@@ -297,6 +298,14 @@ BUDGETS["cpu-long-data4x"] = _cpu_long_more_data(
     "cpu-long-det3x-long's iterations on 4x the training images (4,800): its own shared detector, 1,800 "
     "iterations, then one pose stage of 14,700 on cached features", train_images=4800, detector_iterations=1800,
     pose_iterations=14700, eval_every=2100, checkpoint_every=1000)
+# data4x's head fits its training images to 13 deg and the test images to 16 (GT boxes): again
+# short of iterations rather than of data, so each data4x run continued as det3x-long continued
+# det3x's, for as many iterations again as its pose stage had (29,400 in all), on the same data.
+BUDGETS["cpu-long-data4x-long"] = _continued(
+    "cpu-long-data4x", "each data4x run continued for 14,700 iterations on its frozen detector's cached features at "
+    "the pose stage's peak learning rate (AdamW 1e-3, a fresh warm-up and cosine; 29,400 pose iterations in all)",
+    _continuing_stage("long", "pose", iterations=14700, eval_every=2100, lr=1e-3, feature_cache=1,
+                      checkpoint_every=1000))
 
 
 #: Headline metrics, in table order: (key, label, digits).

@@ -565,3 +565,25 @@ def test_the_more_data_budget_has_det3x_longs_iterations_on_four_times_the_image
     assert Path(det_cfg.data) == Path(pose_cfg.data) == root / "data_seed0"
     assert det_cfg.synthetic_images == pose_cfg.synthetic_images == 4800 and det_cfg.init is None
     assert Path(pose_cfg.init) == root / "seed0" / "shared_detector" / acc.DETECTOR_WEIGHTS
+
+
+def test_the_more_data_continuation_doubles_its_pose_stage_as_det3x_long_did(tmp_path):
+    acc = _load_module()
+    data4x, cont = acc.BUDGETS["cpu-long-data4x"], acc.BUDGETS["cpu-long-data4x-long"]
+    assert cont["continues_runs"] == "cpu-long-data4x"
+    assert all(cont[k] == data4x[k] for k in acc.CONTINUED_RUN_KEYS)
+    (stage,), (det3x_long,) = cont["stages"], acc.BUDGETS["cpu-long-det3x-long"]["stages"]
+    pose = data4x["stages"][1]
+    assert (stage["iterations"], stage["eval_every"]) == (pose["iterations"], pose["eval_every"]) == (14700, 2100)
+    # det3x-long's stage but for its length and evaluations.
+    changed = ("iterations", "eval_every")
+    assert {k: v for k, v in stage.items() if k not in changed} == {
+        k: v for k, v in det3x_long.items() if k not in changed}
+    # It starts from each data4x run's last checkpoint, on that run's data.
+    (cfg,) = acc._stage_configs("tabletop", "cpu-long-data4x-long", 1, "roi_nl_7x7", tmp_path, "cpu", check_files=False)
+    root = tmp_path / "tabletop" / "cpu-long-data4x"
+    assert Path(cfg.init) == root / "seed1" / "roi_nl_7x7" / "pose" / "checkpoint.pt"
+    assert Path(cfg.data) == root / "data_seed1" and cfg.synthetic_images == 4800
+    assert (cfg.iterations, cfg.lr, cfg.trainable, cfg.feature_cache) == (14700, 1e-3, "pose", 1)
+    with pytest.raises(FileNotFoundError, match=r"continues the runs of budget 'cpu-long-data4x', whose run of seed 1"):
+        acc._stage_configs("tabletop", "cpu-long-data4x-long", 1, "roi_nl_7x7", tmp_path, "cpu")
