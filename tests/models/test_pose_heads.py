@@ -52,6 +52,15 @@ class TestPoseHead:
                                              "non_local_mode='dot_product'"):
             small_head(non_local_mode="dot_product", non_local_scale=True)
 
+    @pytest.mark.parametrize("option, value", [("non_local_sub_sample", True), ("non_local_mode", "gaussian"),
+                                               ("non_local_bn", False)])
+    def test_the_blocks_options_are_never_dropped(self, option, value):
+        # Each configures the non-local block: without the block it would be silently lost.
+        with pytest.raises(ValueError, match=rf"{option}={value!r} configures the non-local block, instead got "
+                                             r"non_local=False"):
+            small_head(non_local=False, **{option: value})
+        assert not small_head(non_local=False).has_non_local  # the defaults are fine
+
     def test_non_local_bn_makes_a_roi_depend_on_its_batch_mates(self):
         # In training, the default block's batch norm takes its statistics over the RoIs of the
         # batch; without it (non_local_bn=False) a RoI's features are its own.
@@ -197,12 +206,23 @@ class TestConstantPosePredictor:
         [
             (torch.ones(2, 5), torch.zeros(2, 3), r"rot_codes must have shape \(K, 4\) or \(K, 6\), instead got \(2, 5\)"),
             (torch.ones(2, 4), torch.zeros(3, 3), r"trans_codes must have shape \(2, 3\), instead got \(3, 3\)"),
-            (torch.ones(2, 4), torch.full((2, 3), float("nan")), "trans_codes must be finite"),
+            (torch.ones(2, 4), torch.full((2, 3), float("nan")), "trans_codes must be finite, instead got 6 "
+                                                                 "non-finite values"),
+            # Row 0 (the background) is never used; every other row must decode to a rotation.
+            (torch.tensor([[0.0] * 4, [1.0, 0, 0, 0], [0.0] * 4]), torch.zeros(3, 3),
+             r"rot_codes must be a non-zero quaternion .* in every row, instead got \[0.0, 0.0, 0.0, 0.0\] at index 2"),
+            (torch.tensor([[1.0, 0, 0, 0, 1, 0], [1.0, 0, 0, 2, 0, 0]]), torch.zeros(2, 3),
+             r"rot_codes must be two linearly independent columns .* at index 1"),
         ],
     )
     def test_bad_input(self, rot, trans, match):
         with pytest.raises(ValueError, match=match):
             ConstantPosePredictor(rot, trans)
+        ConstantPosePredictor(torch.tensor([[0.0] * 4, [1.0, 0, 0, 0]]), torch.zeros(2, 3))  # row 0 unchecked
+
+    def test_integer_codes_are_a_type_error(self):
+        with pytest.raises(TypeError, match="rot_codes must be a floating-point tensor, instead got dtype torch.int64"):
+            ConstantPosePredictor(torch.ones(2, 4, dtype=torch.long), torch.zeros(2, 3))
 
 
 @pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning", "ignore::DeprecationWarning")

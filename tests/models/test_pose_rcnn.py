@@ -26,6 +26,7 @@ from torchvision.ops.misc import FrozenBatchNorm2d
 from torchvision_pose.models import (
     BoxOnlyPosePredictor,
     PoseHead,
+    PosePredictor,
     PoseRCNN,
     PoseRCNNTransform,
     PoseRoIHeads,
@@ -133,6 +134,22 @@ class TestTraining:
                           non_local_scale=True)
         model = tiny_model(objects, pose_head=scaled, pose_representation_size=32, non_local_scale=True)
         assert model.roi_heads.pose_head is scaled
+
+    def test_class_agnostic_pose_is_never_dropped(self, objects):
+        # The flag builds the default predictor: a given per-class one would silently replace it.
+        with pytest.raises(ValueError, match=r"class_agnostic_pose=True builds the default pose predictor, instead "
+                                             r"got a given per-class pose_predictor \(PosePredictor\)"):
+            tiny_model(objects, pose_predictor=PosePredictor(32, objects.num_classes), pose_representation_size=32,
+                       class_agnostic_pose=True)
+        agnostic = PosePredictor(32, objects.num_classes, class_agnostic=True)
+        model = tiny_model(objects, pose_predictor=agnostic, pose_representation_size=32, class_agnostic_pose=True)
+        assert model.roi_heads.pose_predictor is agnostic
+        # The box-only predictor is class-agnostic, and a given one is kept rather than replaced.
+        given = BoxOnlyPosePredictor()
+        model = tiny_model(objects, box_only_pose=True, pose_predictor=given, class_agnostic_pose=True)
+        assert model.roi_heads.pose_predictor is given
+        with pytest.raises(ValueError, match=r"pose_predictor.rotation_dim must match pose_coder.rotation_dim \(6"):
+            tiny_model(objects, box_only_pose=True, pose_predictor=BoxOnlyPosePredictor(4), rotation_repr="6d")
 
     def test_pose_roi_output_size_sizes_pooler_and_head(self, objects):
         # The pooled map and the head agree on the size, and the head's input is that size.

@@ -201,3 +201,5 @@ class TestRotationAngle:
             rotation_angle(torch.eye(3), torch.zeros(3))
         with pytest.raises(TypeError, match="R2 must have the same dtype as R1"):
             rotation_angle(torch.eye(3), torch.eye(3, dtype=torch.float64))
+        with pytest.raises(TypeError, match=r"R2 must be on the same device as R1 \(cpu\), instead got meta"):
+            rotation_angle(torch.eye(3), torch.eye(3, device="meta"))

@@ -19,6 +19,7 @@ from torch import Tensor, nn
 from torchvision.ops.misc import Conv2dNormActivation
 
 from torchvision_pose.ops import NonLocalBlock2d
+from torchvision_pose.ops.pose_coder import _check_rotation_code
 
 __all__ = ["PoseHead", "PosePredictor", "BoxOnlyPosePredictor", "ConstantPosePredictor"]
 
@@ -130,6 +131,11 @@ class PoseHead(nn.Module):
             raise ValueError("non_local_scale=True needs the non-local block, instead got non_local=False")
         if not non_local_bn and not non_local:
             raise ValueError("non_local_bn=False configures the non-local block, instead got non_local=False")
+        if non_local_sub_sample and not non_local:
+            raise ValueError("non_local_sub_sample=True configures the non-local block, instead got non_local=False")
+        if non_local_mode != "embedded_gaussian" and not non_local:
+            raise ValueError(f"non_local_mode={non_local_mode!r} configures the non-local block, instead got "
+                             "non_local=False")
         if non_local_scale and non_local_mode == "dot_product":
             raise ValueError("non_local_scale=True applies to the softmax modes, instead got "
                              "non_local_mode='dot_product'")
@@ -276,8 +282,8 @@ class ConstantPosePredictor(nn.Module):
 
     Args:
         rot_codes: ``(K, rotation_dim)`` rotation codes, row ``k`` for label ``k`` (row 0, the
-            background, is never used), ``rotation_dim`` 4 or 6; each row must be a valid code (a
-            non-zero quaternion, two independent 6D columns).
+            background, is never used), ``rotation_dim`` 4 or 6; every other row must be a valid
+            code (a non-zero quaternion, two independent 6D columns).
         trans_codes: ``(K, 3)`` translation codes.
 
     Shape:
@@ -300,8 +306,13 @@ class ConstantPosePredictor(nn.Module):
             shape = tuple(trans_codes.shape) if isinstance(trans_codes, Tensor) else type(trans_codes).__name__
             raise ValueError(f"trans_codes must have shape ({rot_codes.shape[0]}, 3), instead got {shape}")
         for name, codes in (("rot_codes", rot_codes), ("trans_codes", trans_codes)):
-            if not codes.is_floating_point() or not bool(torch.isfinite(codes).all()):
-                raise ValueError(f"{name} must be finite floating-point values, instead got {codes.tolist()}")
+            if not codes.is_floating_point():
+                raise TypeError(f"{name} must be a floating-point tensor, instead got dtype {codes.dtype}")
+            if not bool(torch.isfinite(codes).all()):
+                raise ValueError(f"{name} must be finite, instead got {int((~torch.isfinite(codes)).sum())} "
+                                 f"non-finite values")
+        # Decoding trusts the predictor's codes (no per-RoI check): refuse one that is no rotation.
+        _check_rotation_code(rot_codes[1:], "quat" if rot_codes.shape[1] == 4 else "6d", "rot_codes", first_row=1)
         self.rotation_dim = int(rot_codes.shape[1])
         self.class_agnostic = False
         self.num_outputs = int(rot_codes.shape[0])

@@ -175,7 +175,12 @@ def _build_pose_branch(
         if pose_roi_pool is None:
             pose_roi_pool = MultiScaleRoIAlign(featmap_names=featmap_names, output_size=1, sampling_ratio=1)
         pose_head = nn.Flatten(start_dim=1)
-        pose_predictor = BoxOnlyPosePredictor(coder.rotation_dim)
+        if pose_predictor is None:  # a given one is kept: PoseRoIHeads checks its rotation_dim
+            pose_predictor = BoxOnlyPosePredictor(coder.rotation_dim)
+    if class_agnostic_pose and pose_predictor is not None and not getattr(pose_predictor, "class_agnostic", False):
+        raise ValueError(f"class_agnostic_pose=True builds the default pose predictor, instead got a given "
+                         f"per-class pose_predictor ({type(pose_predictor).__name__}); build it with "
+                         "class_agnostic=True instead")
     if pose_roi_pool is None and pose_roi_all_levels:
         pose_roi_pool = AllLevelsRoIAlign(featmap_names, output_size=size or 14, sampling_ratio=2)
     if pose_roi_pool is None:

@@ -116,8 +116,9 @@ def _check_rotations(R: object, name: str) -> Tensor:
     return check_rotations(R, name)
 
 
-def _check_rotation_code(rot_code: Tensor, rotation_repr: str) -> None:
-    """Reject codes that normalize to no rotation (a zero quaternion, parallel 6D columns).
+def _check_rotation_code(rot_code: Tensor, rotation_repr: str, name: str = "rot_code", first_row: int = 0) -> None:
+    """Reject codes that normalize to no rotation (a zero quaternion, parallel 6D columns); the
+    error names ``name`` and the row, counted from ``first_row``.
 
     The normalizations floor a norm at ``_NORMALIZE_FLOOR`` (Kornia's and ``F.normalize``'s 1e-12):
     below it a code would decode to a matrix that is no rotation, so that floor (or the dtype's
@@ -142,7 +143,8 @@ def _check_rotation_code(rot_code: Tensor, rotation_repr: str) -> None:
                 f"norm above {floor:.3g})")
     if bool(bad.any()):
         i = int(torch.nonzero(bad)[0])
-        raise ValueError(f"rot_code must be {what} in every row, instead got {rot_code[i].tolist()} at index {i}")
+        raise ValueError(f"{name} must be {what} in every row, instead got {rot_code[i].tolist()} at index "
+                         f"{i + first_row}")
 
 
 def _check_pose_inputs(R_m2c: object, t_m2c: object, boxes: object, K: object) -> tuple[Tensor, Tensor, Tensor, Tensor]:
