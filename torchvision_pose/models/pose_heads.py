@@ -71,7 +71,8 @@ class PoseHead(nn.Module):
         in_channels: channels ``C`` of the pooled features (the FPN's ``out_channels``).
         resolution: spatial size ``S`` of the pooled features (``pose_roi_pool.output_size``).
         non_local: insert the non-local block (``False`` is the paper's ablation without
-            self-attention; the block's parameters are then absent).
+            self-attention; the block's parameters are then absent, and the ``non_local_*``
+            options below must keep their defaults).
         non_local_channels: ``inter_channels`` of the non-local block.
         non_local_mode: ``"embedded_gaussian"`` | ``"dot_product"`` | ``"gaussian"``.
         non_local_sub_sample: 2x2 max-pool the non-local keys and values.

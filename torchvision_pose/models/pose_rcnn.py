@@ -332,7 +332,8 @@ class PoseRCNN(FasterRCNN):
             (default ``False``, the paper's formula; see :class:`~torchvision_pose.ops.NonLocalBlock2d`).
         pose_head_channels: channels of the head's strided convolutions.
         pose_representation_size: the head's output length.
-        class_agnostic_pose: one pose code for all classes instead of one per class.
+        class_agnostic_pose: one pose code for all classes instead of one per class (the default
+            predictor's; a given ``pose_predictor`` must then be class-agnostic itself).
         box_only_pose: the box-only baseline (:class:`BoxOnlyPosePredictor`, no learned pose).
         pose_rois_per_image, pose_gt_jitter, pose_jitter_scale, pose_jitter_shift, pose_loss,
             pose_point_weight, pose_corner_weight, pose_point_beta, pose_corner_beta: training of
