@@ -130,13 +130,11 @@ class PoseHead(nn.Module):
             raise ValueError(f"num_convs must be a non-negative int, instead got {num_convs!r}")
         if non_local_scale and not non_local:
             raise ValueError("non_local_scale=True needs the non-local block, instead got non_local=False")
-        if not non_local_bn and not non_local:
-            raise ValueError("non_local_bn=False configures the non-local block, instead got non_local=False")
-        if non_local_sub_sample and not non_local:
-            raise ValueError("non_local_sub_sample=True configures the non-local block, instead got non_local=False")
-        if non_local_mode != "embedded_gaussian" and not non_local:
-            raise ValueError(f"non_local_mode={non_local_mode!r} configures the non-local block, instead got "
-                             "non_local=False")
+        block_options = {"non_local_bn": (non_local_bn, True), "non_local_sub_sample": (non_local_sub_sample, False),
+                         "non_local_mode": (non_local_mode, "embedded_gaussian")}
+        for option, (value, default) in block_options.items():
+            if not non_local and value != default:
+                raise ValueError(f"{option}={value!r} configures the non-local block, instead got non_local=False")
         if non_local_scale and non_local_mode == "dot_product":
             raise ValueError("non_local_scale=True applies to the softmax modes, instead got "
                              "non_local_mode='dot_product'")

@@ -15,6 +15,7 @@ from kornia.geometry.conversions import quaternion_to_rotation_matrix, rotation_
 from torch import Tensor
 
 from torchvision_pose._checks import check_floating, check_shape
+from torchvision_pose.ops.roi_camera import _check_like
 
 __all__ = [
     "quaternion_to_matrix",
@@ -162,10 +163,7 @@ def rotation_angle(R1: Tensor, R2: Tensor) -> Tensor:
     """
     R1 = _check_input(R1, ("*", 3, 3), "R1")
     R2 = _check_input(R2, ("*", 3, 3), "R2")
-    if R1.dtype != R2.dtype:
-        raise TypeError(f"R2 must have the same dtype as R1 ({R1.dtype}), instead got {R2.dtype}")
-    if R1.device != R2.device:
-        raise TypeError(f"R2 must be on the same device as R1 ({R1.device}), instead got {R2.device}")
+    _check_like(R2, R1, "R2", "R1")
     R = R1.transpose(-1, -2) @ R2
     skew = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], dim=-1)
     sin = 0.5 * _safe_norm(skew)
