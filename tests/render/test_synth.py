@@ -292,6 +292,30 @@ class TestOtherInputs:
         np.testing.assert_array_equal(rgb[0, 0], [10, 200, 30])  # BGR on disk, as written
 
 
+    def test_a_resume_whose_background_folder_changed_is_refused(self, tmp_path):
+        # Image n picks the i-th file of the folder's sorted list: with an image added, the images
+        # still to draw would choose among other files than the finished ones did.
+        bg = tmp_path / "bg"
+        bg.mkdir()
+        cv2.imwrite(str(bg / "a.png"), np.full((40, 60, 3), (10, 200, 30), np.uint8))
+        kw = {**SETTINGS, "num_images": 1, "objects_per_image": (1, 1), "sampler": "full", "background_dir": bg}
+        generate_bop_dataset(tmp_path / "d", demo_meshes(["can"]), **kw)
+        manifest = tmp_path / "d" / "tvpose_synth_train_pbr.json"
+        assert _json(manifest)["backgrounds"]["images"] == 1
+        cv2.imwrite(str(bg / "b.png"), np.full((40, 60, 3), (200, 10, 30), np.uint8))
+        with pytest.raises(ValueError, match=r"generated with other settings \(backgrounds differ\)"):
+            generate_bop_dataset(tmp_path / "d", demo_meshes(["can"]), **{**kw, "num_images": 2})
+        (bg / "b.png").unlink()  # the same folder again: the resume goes on
+        r = generate_bop_dataset(tmp_path / "d", demo_meshes(["can"]), **{**kw, "num_images": 2})
+        assert (r.num_rendered, r.num_skipped) == (1, 1)
+        # A manifest written before the folder's images were recorded is resumed as before.
+        old = _json(manifest)
+        del old["backgrounds"]
+        manifest.write_text(json.dumps(old))
+        r = generate_bop_dataset(tmp_path / "d", demo_meshes(["can"]), **{**kw, "num_images": 3})
+        assert (r.num_rendered, r.num_skipped) == (1, 2)
+
+
 class TestEdgeCases:
     @pytest.mark.filterwarnings("ignore:invalid value encountered in divide:RuntimeWarning")  # trimesh, a sheet
     def test_a_flat_mesh_renders_with_the_full_sampler_and_is_refused_on_a_table(self, tmp_path):

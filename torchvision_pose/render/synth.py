@@ -397,6 +397,15 @@ def _models_info(mesh_mm: trimesh.Trimesh) -> dict:
     return info
 
 
+def _background_record(folder: ImageFolder) -> dict[str, Any]:
+    """The images a background draw chooses among: their count and a digest of their names and
+    sizes (a file's bytes are not read: a folder of thousands of photos would take minutes)."""
+    h = hashlib.sha1()
+    for path in folder.paths:
+        h.update(f"{os.path.basename(path)}\t{os.path.getsize(path)}\n".encode())
+    return {"images": len(folder.paths), "digest": h.hexdigest()[:16]}
+
+
 def _mesh_digest(m: trimesh.Trimesh) -> str:
     h = hashlib.sha1()
     h.update(np.ascontiguousarray(m.vertices, np.float64).tobytes())
@@ -712,8 +721,9 @@ def generate_bop_dataset(
         raise ValueError(f"image_format must be 'png' or 'jpg', instead got {image_format!r}")
     if not depth_scale > 0:
         raise ValueError(f"depth_scale must be > 0, instead got {depth_scale}")
-    if background_dir is not None:
-        ImageFolder(background_dir)  # fail now, with its clear message, rather than in a worker
+    # Fail now, with its clear message, rather than in a worker; the manifest records which images
+    # the draws choose among (image n picks the i-th file of the sorted list).
+    backgrounds = None if background_dir is None else _background_record(ImageFolder(background_dir))
 
     meshes, unit = _resolve_meshes(objects, unit)
     object_set = _object_set(meshes, unit)  # also checks that the unit is plausible
@@ -736,6 +746,7 @@ def generate_bop_dataset(
         "visib_delta": float(visib_delta),
         "image_ext": f".{image_format}",
         "background_dir": None if background_dir is None else os.path.abspath(os.fspath(background_dir)),
+        "backgrounds": backgrounds,
         "objects": [
             {"obj_id": int(m.metadata["obj_id"]), "name": m.metadata["name"], "digest": _mesh_digest(m)}
             for m in meshes
@@ -748,6 +759,8 @@ def generate_bop_dataset(
         if resume:
             other_format = old.get("format") if old.get("format") != cfg["format"] else None
             ignored = ("backend", "format")
+            if "backgrounds" not in old:  # written before the manifest recorded the folder's images
+                ignored += ("backgrounds",)
             diff = sorted(k for k in set(old) | set(cfg) if k not in ignored and old.get(k) != cfg.get(k))
             if diff:
                 raise ValueError(
