@@ -244,6 +244,45 @@ class TestDeterminismAndResume:
         rgb = sorted(p.name for p in (copy / "train_pbr" / "000000" / "rgb").iterdir())
         assert rgb == [f"{i:06d}.jpg" for i in range(NUM)]
 
+    def test_regenerating_with_other_objects_replaces_models_and_scene_folders(self, dataset, tmp_path):
+        # The "settings differ" error says resume=False regenerates: it does, also when the objects
+        # changed (models/ is rewritten, the old objects' files go) and with fewer scenes (a scene
+        # folder the new split does not reach would be left without its annotations).
+        root, _ = dataset
+        copy = tmp_path / "ds"
+        shutil.copytree(root, copy)
+        kw = {**SETTINGS, "num_images": 2, "images_per_scene": 1}
+        generate_bop_dataset(copy, demo_meshes(), resume=False, **kw)
+        assert sorted(p.name for p in (copy / "train_pbr").iterdir()) == ["000000", "000001"]
+        with pytest.raises(ValueError, match=r"generated with other settings \(objects differ\)"):
+            generate_bop_dataset(copy, demo_meshes(["can", "mug"]), **kw)
+        r = generate_bop_dataset(copy, demo_meshes(["can", "mug"]), resume=False, **{**kw, "num_images": 1})
+        assert r.num_rendered == 1
+        assert sorted(p.name for p in (copy / "train_pbr").iterdir()) == ["000000"]
+        assert sorted(_json(copy / "models" / "models_info.json"), key=int) == ["1", "2"]
+        assert sorted(p.name for p in (copy / "models").glob("obj_*.ply")) == ["obj_000001.ply", "obj_000002.ply"]
+        assert sorted(p.name for p in (copy / "models").glob("obj_*.png")) == ["obj_000001.png", "obj_000002.png"]
+
+    def test_regenerating_checks_everything_before_it_removes_anything(self, dataset, tmp_path):
+        # A sibling split of another camera refuses the regeneration: the split is left as it was.
+        root, _ = dataset
+        copy = tmp_path / "ds"
+        shutil.copytree(root, copy)
+        before = _files(copy)
+        manifest = _json(copy / "tvpose_synth_train_pbr.json")
+        (copy / "tvpose_synth_test.json").write_text(json.dumps({**manifest, "split": "test", "width": W * 2}))
+        with pytest.raises(ValueError, match=r"holds a 'test' split rendered with another camera"):
+            generate_bop_dataset(copy, demo_meshes(), resume=False, **SETTINGS)
+        assert _files(copy) == before
+        # A foreign models/ (no manifest of this split) is refused before anything is written too.
+        other = tmp_path / "other"
+        (other / "models").mkdir(parents=True)
+        shutil.copy(copy / "models" / "models_info.json", other / "models" / "models_info.json")
+        with pytest.raises(ValueError, match=r"describes other objects \(obj_ids \[1, 2, 3, 4, 5, 6\]\) than the "
+                                             r"ones given \(obj_ids \[1\]\)"):
+            generate_bop_dataset(other, demo_meshes(["can"]), resume=False, **SETTINGS)
+        assert sorted(p.name for p in other.iterdir()) == ["models"]
+
     def test_depth_beyond_the_png_range_warns_only_where_it_drops_object_pixels(self):
         from torchvision_pose.render.synth import _depth_png_units
 
@@ -414,11 +453,25 @@ class TestBadInput:
             ({"sampler": "space"}, "sampler must be"),
             ({"backend": "vulkan"}, "backend must be"),
             ({"split": "../x"}, "split must be"),
+            ({"seed": -1}, r"seed must be an integer >= 0 .*instead got -1"),
+            ({"seed": 1.5}, r"seed must be an integer >= 0 .*instead got 1.5"),
+            ({"visib_delta": 15}, r"visib_delta must be in \(0, 0.1\] metres \(BOP's tolerance of 15 mm is 0.015\), "
+                                  r"instead got 15"),
+            ({"visib_delta": -0.01}, r"visib_delta must be in \(0, 0.1\] metres"),
+            ({"depth_scale": float("inf")}, r"depth_scale must be a finite number > 0 .*instead got inf"),
+            ({"depth_scale": 10.0}, r"depth_scale must be at most half of visib_delta \(15 mm\).*instead got 10.0"),
+            ({"sampler_options": {"elevation": 30}},
+             r"sampler_options: the 'tabletop' sampler takes \['elevation_deg', .*\], instead got \['elevation'\]"),
+            ({"sampler_options": {"max_tries": 0}},
+             r"the 'tabletop' sampler cannot draw image 0 with these settings \(sampler_options \{'max_tries': 0\}\): "
+             r"max_tries must be an integer >= 1, instead got 0"),
+            ({"sampler_options": {"elevation_deg": [50, 40]}}, r"cannot draw image 0 .*elevation_deg must be"),
         ],
     )
     def test_bad_settings(self, tmp_path, change, match):
         with pytest.raises(ValueError, match=match):
             generate_bop_dataset(tmp_path / "x", demo_meshes(["can"]), **{**SETTINGS, **change})
+        assert not (tmp_path / "x").exists() or not any((tmp_path / "x").iterdir())  # nothing written
 
     def test_bad_objects(self, tmp_path):
         with pytest.raises(TypeError, match="objects must be"):

@@ -10,7 +10,9 @@ Two backends render a :class:`~torchvision_pose.render.scenes.Scene` into the sa
 Both sample each pixel at its centre in the OpenCV convention (``docs/conventions.md``): pixel
 ``(i, j)`` (column, row) sees the ray through ``K^-1 [i, j, 1]^T``. The GL backend gets there with
 a projection matrix built from ``K`` (:func:`projection_from_K`), the ray caster by casting those
-rays, so masks agree to the pixel and depths to float precision. Both shade with the same
+rays, so masks agree but for pixels whose centre lies on a silhouette's edge (the tests ask for at
+least 99 % of the pixels) and depths within a millimetre (GL's depth buffer is quantized; GL also
+clips at ``NEAR_M`` and ``FAR_M``, the ray caster does not). Both shade with the same
 two-sided Blinn-Phong model (:func:`shade`), so colours agree closely too (texture filtering
 differs: GL uses mipmaps).
 

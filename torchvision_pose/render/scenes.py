@@ -265,6 +265,11 @@ def _check_camera(K: np.ndarray, width: int, height: int) -> np.ndarray:
     return K
 
 
+def _check_max_tries(max_tries: int) -> None:
+    if isinstance(max_tries, bool) or not isinstance(max_tries, (int, np.integer)) or max_tries < 1:
+        raise ValueError(f"max_tries must be an integer >= 1, instead got {max_tries!r}")
+
+
 def _pick_objects(rng: np.random.Generator, num_available: int, num_objects: int) -> np.ndarray:
     if num_objects < 1:
         raise ValueError(f"num_objects must be >= 1, instead got {num_objects}")
@@ -347,6 +352,7 @@ def sample_tabletop_scene(
         ((2, 3, 3), True)
     """
     K = _check_camera(K, width, height)
+    _check_max_tries(max_tries)
     lo_e, hi_e = elevation_deg
     if not 0 < lo_e <= hi_e <= 90:
         raise ValueError(f"elevation_deg must be (lo, hi) with 0 < lo <= hi <= 90, instead got {elevation_deg}")
@@ -481,6 +487,9 @@ def sample_full_scene(
         True
     """
     K = _check_camera(K, width, height)
+    _check_max_tries(max_tries)
+    if not 0 <= margin < 0.5:
+        raise ValueError(f"margin must be in [0, 0.5), instead got {margin!r}")
     idx = _pick_objects(rng, len(objects), num_objects)
     Kinv = np.linalg.inv(K)
     placed_idx, Rs, ts, spheres = [], [], [], []

@@ -36,7 +36,9 @@ it stopped.
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
+import math
 import multiprocessing
 import os
 import shutil
@@ -63,7 +65,7 @@ from torchvision_pose.render.meshes import (
     scale_mesh,
     symmetry_transforms,
 )
-from torchvision_pose.render.scenes import SAMPLERS, SceneObject
+from torchvision_pose.render.scenes import SAMPLERS, Scene, SceneObject
 
 __all__ = ["generate_bop_dataset", "SynthResult"]
 
@@ -151,6 +153,34 @@ def _bbox_xywh(mask: np.ndarray, x0: int, y0: int) -> list[int]:
     return [int(cols[0] + x0), int(rows[0] + y0), int(cols[-1] - cols[0]), int(rows[-1] - rows[0])]
 
 
+def _draw_scene(cfg: dict, scene_objects: list[SceneObject], K: np.ndarray, backgrounds: ImageFolder | None,
+                n: int) -> Scene:
+    """The scene of image ``n``: a function of the manifest's settings and ``n`` alone."""
+    rng = np.random.default_rng(np.random.SeedSequence([cfg["seed"], n]))
+    lo, hi = cfg["objects_per_image"]
+    return SAMPLERS[cfg["sampler"]](
+        rng, scene_objects, K, cfg["width"], cfg["height"], num_objects=int(rng.integers(lo, hi + 1)),
+        backgrounds=backgrounds, **cfg["sampler_options"],
+    )
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+
+
+def _check_sampler_options(sampler: str, options: dict[str, Any]) -> None:
+    """Refuse an option the sampler does not take, naming the ones it does."""
+    params = inspect.signature(SAMPLERS[sampler]).parameters
+    accepted = [name for name, p in params.items() if p.kind is p.KEYWORD_ONLY and name not in _SAMPLER_ARGS]
+    unknown = sorted(set(options) - set(accepted))
+    if unknown:
+        raise ValueError(f"sampler_options: the {sampler!r} sampler takes {accepted}, instead got {unknown}")
+
+
+#: What the generator itself passes to the sampler (not sampler options).
+_SAMPLER_ARGS = ("num_objects", "backgrounds")
+
+
 class _ImageWriter:
     """Samples, renders and writes image ``n``; one per process (it owns a renderer)."""
 
@@ -190,12 +220,7 @@ class _ImageWriter:
         cfg = self.cfg
         W, H = cfg["width"], cfg["height"]
         scene_id, im_id = divmod(n, cfg["images_per_scene"])
-        rng = np.random.default_rng(np.random.SeedSequence([cfg["seed"], n]))
-        lo, hi = cfg["objects_per_image"]
-        scene = SAMPLERS[cfg["sampler"]](
-            rng, self.scene_objects, self.K, W, H, num_objects=int(rng.integers(lo, hi + 1)),
-            backgrounds=self.backgrounds, **cfg["sampler_options"],
-        )
+        scene = _draw_scene(cfg, self.scene_objects, self.K, self.backgrounds, n)
         out = self.renderer.render(scene, silhouettes=True)
         jobs: list = []
         record = _write_image_files(
@@ -458,18 +483,34 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def _write_models(root: Path, meshes: list[trimesh.Trimesh]) -> None:
+def _models_infos(meshes: list[trimesh.Trimesh]) -> dict[str, dict]:
+    return {str(int(m.metadata["obj_id"])): _models_info(scale_mesh(m, 1000.0)) for m in meshes}
+
+
+def _check_models(root: Path, meshes: list[trimesh.Trimesh]) -> None:
+    """Refuse an ``out_dir`` whose ``models/`` describes other objects (its ids or diameters)."""
+    info_path = root / "models" / "models_info.json"
+    if not info_path.exists():
+        return
+    old, info = _read_json(info_path), _models_infos(meshes)
+    if set(old) != set(info) or any(abs(old[k].get("diameter", -1) - info[k]["diameter"]) > 1e-3 for k in info):
+        raise ValueError(
+            f"{info_path} describes other objects (obj_ids {sorted(map(int, old))}) than the ones "
+            f"given (obj_ids {sorted(map(int, info))}); choose another out_dir"
+        )
+
+
+def _write_models(root: Path, meshes: list[trimesh.Trimesh], *, replace: bool = False) -> None:
+    """Write ``models/``; ``replace``: remove the model files of objects no longer in the set."""
     models = root / "models"
-    info = {str(int(m.metadata["obj_id"])): _models_info(scale_mesh(m, 1000.0)) for m in meshes}
+    info = _models_infos(meshes)
     info_path = models / "models_info.json"
-    if info_path.exists():
-        old = _read_json(info_path)
-        if set(old) != set(info) or any(abs(old[k].get("diameter", -1) - info[k]["diameter"]) > 1e-3 for k in info):
-            raise ValueError(
-                f"{info_path} describes other objects (obj_ids {sorted(old, key=int)}) than the ones "
-                f"given (obj_ids {sorted(info, key=int)}); choose another out_dir"
-            )
     models.mkdir(parents=True, exist_ok=True)
+    if replace:
+        keep = {f"obj_{int(k):06d}" for k in info}
+        for path in models.glob("obj_*"):
+            if path.stem not in keep and path.suffix in (".ply", ".png"):
+                path.unlink()
     for m in meshes:
         mm = scale_mesh(m, 1000.0)
         stem = f"obj_{int(m.metadata['obj_id']):06d}"
@@ -719,14 +760,26 @@ def generate_bop_dataset(
         raise ValueError(f"split must be a plain folder name, instead got {split!r}")
     if image_format not in ("png", "jpg"):
         raise ValueError(f"image_format must be 'png' or 'jpg', instead got {image_format!r}")
-    if not depth_scale > 0:
-        raise ValueError(f"depth_scale must be > 0, instead got {depth_scale}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0 (numpy's SeedSequence takes no other), instead got {seed!r}")
+    if not _is_number(visib_delta) or not 0 < visib_delta <= 0.1:
+        raise ValueError(f"visib_delta must be in (0, 0.1] metres (BOP's tolerance of 15 mm is 0.015), "
+                         f"instead got {visib_delta!r}")
+    if not _is_number(depth_scale) or not (0 < depth_scale and math.isfinite(depth_scale)):
+        raise ValueError(f"depth_scale must be a finite number > 0 (millimetres per unit of the depth PNGs), "
+                         f"instead got {depth_scale!r}")
+    if depth_scale > 500 * visib_delta:
+        raise ValueError(f"depth_scale must be at most half of visib_delta ({1000 * visib_delta:g} mm): the "
+                         f"visibility test reads depths quantized to depth_scale mm, instead got {depth_scale!r}")
+    _check_sampler_options(sampler, sampler_options)
     # Fail now, with its clear message, rather than in a worker; the manifest records which images
     # the draws choose among (image n picks the i-th file of the sorted list).
-    backgrounds = None if background_dir is None else _background_record(ImageFolder(background_dir))
+    backgrounds_folder = None if background_dir is None else ImageFolder(background_dir)
+    backgrounds = None if backgrounds_folder is None else _background_record(backgrounds_folder)
 
     meshes, unit = _resolve_meshes(objects, unit)
     object_set = _object_set(meshes, unit)  # also checks that the unit is plausible
+    scene_objects = [SceneObject.from_mesh(m, rest_poses=sampler == "tabletop") for m in meshes]
     root = Path(out_dir)
     _check_writable(root)
     split_dir = root / split
@@ -752,6 +805,14 @@ def generate_bop_dataset(
             for m in meshes
         ],
     }
+    # Image 0 as the renderer will draw it (the sampler's own checks of its options, a table too
+    # small for the objects): a failure here would fail the render, after the files below are written.
+    try:
+        _draw_scene(cfg, scene_objects, K, backgrounds_folder, 0)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"the {sampler!r} sampler cannot draw image 0 with these settings "
+                         f"(sampler_options {sampler_options}): {e}") from None
+
     manifest_path = root / f"tvpose_synth_{split}.json"
     other_format = None  # the format of a split written by another version of the generator
     if manifest_path.exists():
@@ -768,20 +829,22 @@ def generate_bop_dataset(
                     "use the same settings to resume, resume=False (tvpose synth --no-resume) to regenerate it, "
                     "or another out_dir"
                 )
-        else:
-            # The image folders go too: an image of another extension left there (png before jpg)
-            # would be read with the new annotations.
-            for scene_dir in split_dir.glob("[0-9]*"):
-                for name in ("scene_gt.json", "scene_camera.json", "scene_gt_info.json"):
-                    (scene_dir / name).unlink(missing_ok=True)
-                for name in (_PARTS, *_IMAGE_DIRS):
-                    shutil.rmtree(scene_dir / name, ignore_errors=True)
     elif split_dir.exists() and any(split_dir.iterdir()):
         raise FileExistsError(
             f"{split_dir} exists and was not written by tvpose synth (no {manifest_path.name}); choose another out_dir"
         )
-
     _check_other_splits(root, split, cfg)
+    # Regenerating this split may replace models/ (the other splits were just checked to share its
+    # objects); otherwise models/ must describe these objects already.
+    replace_models = not resume and manifest_path.exists()
+    if not replace_models:
+        _check_models(root, meshes)
+    if not resume:
+        # Every check passed: nothing was removed before. Whole scene folders go (a scene the new
+        # split does not reach would be left without annotations; an image of another extension,
+        # png before jpg, would be read with the new ones).
+        for scene_dir in split_dir.glob("[0-9]*"):
+            shutil.rmtree(scene_dir, ignore_errors=True)
     done = _finished(split_dir)  # the images already rendered (none left after resume=False's clean-up)
     if resume:
         held = sum(len(ids) for ids in done.values())
@@ -807,10 +870,9 @@ def generate_bop_dataset(
         cfg["format"] = other_format
 
     render_meshes = [RenderMesh.from_trimesh(m) for m in meshes]
-    scene_objects = [SceneObject.from_mesh(m, rest_poses=sampler == "tabletop") for m in meshes]
     obj_ids = [int(m.metadata["obj_id"]) for m in meshes]
 
-    _write_models(root, meshes)
+    _write_models(root, meshes, replace=replace_models)
     _write_json(root / "camera.json", {
         "cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": float(depth_scale),
         "fx": float(K[0, 0]), "fy": float(K[1, 1]), "height": int(height), "width": int(width),
