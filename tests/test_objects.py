@@ -84,6 +84,16 @@ class TestObjectSet:
         torch.testing.assert_close(objs.symmetries[0, 1], torch.from_numpy(flip).float())
         torch.testing.assert_close(objs.symmetries[1, 1], torch.eye(4))  # padding
 
+    def test_symmetries_must_be_rigid_with_the_identity_first(self):
+        pts = [_box_points(0.1, 0.2, 0.3)]
+        scaled = np.diag([2.0, 2.0, 1.0, 1.0])  # a scaling, no symmetry
+        with pytest.raises(ValueError, match=r"the rotation blocks of symmetries must be rotation matrices"):
+            ObjectSet.from_points(pts, symmetries=[[scaled]], num_points=32)
+        flip = torch.diag(torch.tensor([-1.0, -1.0, 1.0, 1.0]))
+        with pytest.raises(ValueError, match=r"symmetries\[0, 0\] must be the identity \(each object's transforms "
+                                             r"start with it\)"):
+            ObjectSet(["a"], torch.rand(1, 32, 3), symmetries=torch.stack([flip, torch.eye(4)])[None])
+
     def test_state_dict_round_trip(self, tmp_path):
         objs = ObjectSet.from_points([_box_points(0.1, 0.2, 0.3)], names=["cup"], num_points=32)
         path = tmp_path / "o.pt"

@@ -164,3 +164,29 @@ def check_rotations(R: object, name: str = "rotations", atol: float = ROTATION_A
                 f"instead entry {i} is off by {err[i].item():.3g}"
             )
     return R
+
+
+def check_symmetry_transforms(T: Tensor, name: str = "symmetries") -> Tensor:
+    """Check ``(..., S, 4, 4)`` model-frame symmetry transforms: each a rigid transform (its
+    rotation block a rotation within :data:`ROTATION_ATOL`, its last row ``[0, 0, 0, 1]``), the
+    identity among the ``S`` of every set (BOP's ``models_info.json`` lists only the non-trivial
+    ones; without the identity a perfect estimate is scored against a flipped pose)."""
+    if T.numel() == 0:
+        return T
+    Tf = T.float() if T.dtype in (torch.float16, torch.bfloat16) else T
+    R = Tf[..., :3, :3].reshape(-1, 3, 3)
+    check_rotations(R, f"the rotation blocks of {name}")
+    last = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=Tf.dtype, device=T.device)
+    bad = (Tf[..., 3, :] - last).abs().amax(dim=-1).reshape(-1) > 1e-6
+    if bool(bad.any()):
+        i = int(torch.nonzero(bad)[0])
+        raise ValueError(f"{name} must be rigid transforms with last row [0, 0, 0, 1], instead transform {i} has "
+                         f"{Tf[..., 3, :].reshape(-1, 4)[i].tolist()}")
+    eye = torch.eye(4, dtype=Tf.dtype, device=T.device)
+    has_identity = ((Tf - eye).abs().amax(dim=(-1, -2)) <= 1e-6).any(dim=-1).reshape(-1)
+    if not bool(has_identity.all()):
+        i = int(torch.nonzero(~has_identity)[0])
+        where = "" if T.dim() == 3 else f" (set {i})"
+        raise ValueError(f"{name} must include the identity among the transforms of each object{where}: BOP's "
+                         f"models_info.json lists only the non-trivial symmetries, add np.eye(4)")
+    return T

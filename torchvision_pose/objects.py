@@ -19,6 +19,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from torchvision_pose._checks import check_finite, check_symmetry_transforms
+
 __all__ = ["BOP_CONTINUOUS_STEPS", "ObjectSet", "UNITS", "bop_symmetries", "box_corners", "continuous_symmetries",
            "max_distance", "reference_size"]
 
@@ -305,6 +307,12 @@ class ObjectSet(nn.Module):
                 raise ValueError(f"{field} must have shape {shape}, instead got {tuple(value.shape)}")
         if symmetries.dim() != 4 or symmetries.shape[0] != C or symmetries.shape[2:] != (4, 4):
             raise ValueError(f"symmetries must have shape ({C}, S, 4, 4), instead got {tuple(symmetries.shape)}")
+        check_symmetry_transforms(check_finite(symmetries, "symmetries"), "symmetries")
+        first = (symmetries[:, 0].double() - torch.eye(4, dtype=torch.float64)).abs().amax(dim=(-1, -2))
+        if C and bool((first > 1e-6).any()):
+            i = int(torch.nonzero(first > 1e-6)[0])
+            raise ValueError(f"symmetries[{i}, 0] must be the identity (each object's transforms start with it), "
+                             f"instead got {symmetries[i, 0].tolist()}")
         if bool((diameters <= 0).any()) or bool((ref_sizes <= 0).any()):
             raise ValueError(
                 f"objects must have positive size, instead got diameters {diameters.tolist()} and "

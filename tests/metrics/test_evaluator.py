@@ -147,11 +147,17 @@ class TestPerfectAndPerturbed:
         # a 10 deg step of the can; the float32 symmetries resolve angles near 0 to ~0.03 deg (arccos)
         assert row["median_rotation_error_sym_deg"] == pytest.approx(0.0, abs=0.05)
 
-    def test_instance_errors_equal_the_public_functions(self, objects):
-        # The evaluator's one-pass kernel must agree with add, adds, projection_error, mssd, mspd.
+    @pytest.mark.parametrize("method", ["kdtree", "cdist"])
+    def test_instance_errors_equal_the_public_functions(self, objects, method, monkeypatch):
+        # The evaluator's one-pass kernel must agree with add, adds, projection_error, mssd, mspd,
+        # with either ADD-S search (cdist is the GPU's default); cdist's (rows, P, P) distances in
+        # sub-chunks of two rows here (its chunk is sized for P * P values a row, not P * 3).
+        import torchvision_pose.metrics.pose_errors as pe
         from torchvision_pose.metrics import add, adds, mspd, mssd, projection_error, rotation_error
 
-        ev = PoseEvaluator(objects)
+        if method == "cdist":
+            monkeypatch.setattr(pe, "_CHUNK_ELEMENTS", 2 * 108 * 108)
+        ev = PoseEvaluator(objects, adds_method=method)
         gts = [pose(20 + i) for i in range(4)]
         ests = [
             (torch.from_numpy(Rotation.from_rotvec([0.1 * i, 0.05, 0.0]).as_matrix()) @ p[0], p[1] + 0.01 * i)

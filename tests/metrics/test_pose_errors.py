@@ -298,6 +298,45 @@ class TestRotationError:
         e = rotation_error(R, R.clone())
         assert bool(torch.isfinite(e).all()) and float(e.max()) < 1e-5
 
+    def test_matrices_with_rounding_drift_as_the_references_compute_them(self):
+        # BOP's and the YCB-Video toolbox's re: arccos((tr(R_est inv(R_gt)) - 1) / 2). For matrices
+        # stored with drift (a scale of 1 - 1e-5, within check_rotations' tolerance) a matrix is
+        # 0 degrees from itself; tr(R_est R_gt^T) would give about 0.3 degrees.
+        R, _ = random_poses(6, 40)
+        drift = R * (1 - 1e-5)
+        np.testing.assert_allclose(rotation_error(drift, drift.clone()).numpy(), 0.0, atol=1e-5)
+        Re, _ = random_poses(6, 41)
+        Re = Re * (1 + 3e-5)
+        ref = [np.degrees(np.arccos(np.clip((np.trace(a @ np.linalg.inv(b)) - 1) / 2, -1, 1)))
+               for a, b in zip(Re.numpy(), drift.numpy())]
+        np.testing.assert_allclose(rotation_error(Re, drift).numpy(), ref, atol=1e-7)
+        # with symmetries, the inverse of each R_gt S_R
+        syms = self._symmetries(3, 42)
+        ref_sym = [min(np.degrees(np.arccos(np.clip((np.trace(a @ np.linalg.inv(b @ S[:3, :3])) - 1) / 2, -1, 1)))
+                       for S in syms.numpy()) for a, b in zip(Re.numpy(), drift.numpy())]
+        np.testing.assert_allclose(rotation_error(Re, drift, syms).numpy(), ref_sym, atol=1e-7)
+
+    def test_symmetries_that_are_no_rigid_transforms_or_lack_the_identity_are_refused(self):
+        Re, _ = random_poses(2, 43)
+        Rg, _ = random_poses(2, 44)
+        flip = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=torch.float64))
+        # BOP's models_info lists only the non-trivial transforms: the flip alone would score a
+        # perfect estimate against the flipped pose.
+        with pytest.raises(ValueError, match=r"symmetries must include the identity among the transforms of each "
+                                             r"object: BOP's models_info.json lists only the non-trivial"):
+            rotation_error(Re, Rg, flip[None])
+        with pytest.raises(ValueError, match=r"\(set 1\)"):
+            rotation_error(Re, Rg, torch.stack([torch.stack([torch.eye(4, dtype=torch.float64), flip]),
+                                                torch.stack([flip, flip])]))
+        zeros = torch.stack([torch.eye(4, dtype=torch.float64), torch.zeros(4, 4, dtype=torch.float64)])
+        with pytest.raises(ValueError, match=r"the rotation blocks of symmetries must be rotation matrices .*entry 1"):
+            mssd(Re, torch.zeros(2, 3, dtype=torch.float64), Rg, torch.zeros(2, 3, dtype=torch.float64),
+                 object_points(), zeros)
+        bad_row = torch.stack([torch.eye(4, dtype=torch.float64), flip.clone()])
+        bad_row[1, 3, 0] = 0.5
+        with pytest.raises(ValueError, match=r"last row \[0, 0, 0, 1\], instead transform 1 has \[0.5, 0.0, 0.0, 1.0\]"):
+            rotation_error(Re, Rg, bad_row)
+
     def test_against_scipy(self):
         Ra, _ = random_poses(6, 19)
         Rb, _ = random_poses(6, 20)

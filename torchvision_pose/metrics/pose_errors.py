@@ -46,6 +46,7 @@ from torchvision_pose._checks import (
     check_intrinsics,
     check_rotations,
     check_shape,
+    check_symmetry_transforms,
     check_tensor,
 )
 
@@ -147,7 +148,7 @@ def _check_symmetries(symmetries: object | None, n: int, device: torch.device) -
     if symmetries.shape[-3] == 0:
         raise ValueError("symmetries must hold at least one transform (the identity), instead got S = 0")
     _check_device(symmetries, "symmetries", device)
-    return symmetries
+    return check_symmetry_transforms(symmetries, "symmetries")
 
 
 def _warn_on_unit_mixup(points: Tensor, t_gt: Tensor) -> None:
@@ -433,6 +434,16 @@ def _adds_cdist(R_est: Tensor, t_est: Tensor, R_gt: Tensor, t_gt: Tensor, points
     return out
 
 
+def _nearest_by_cdist(q: Tensor, points: Tensor) -> Tensor:
+    """Index of the nearest of the ``(P, 3)`` ``points`` for each of the ``(c, P, 3)`` queries, in
+    chunks whose ``(rows, P, P)`` distance matrix fits the chunk budget (a chunk sized for ``P * 3``
+    values per row would be ``P / 3`` times larger: 15 GB at YCB-Video's 2,620 points)."""
+    c, P = q.shape[0], points.shape[0]
+    step = _chunk_rows(c, P * P)
+    return torch.cat([torch.cdist(q[a : a + step], points.expand(min(step, c - a), P, 3)).argmin(dim=-1)
+                      for a in range(0, c, step)])
+
+
 def add_or_adds(
     R_est: Tensor,
     t_est: Tensor,
@@ -488,11 +499,14 @@ def add_or_adds(
 
 
 def rotation_error(R_est: Tensor, R_gt: Tensor, symmetries: Tensor | None = None) -> Tensor:
-    r"""Angle of the relative rotation ``R_est R_gt^T``, in degrees; with ``symmetries``, the
+    r"""Angle of the relative rotation ``R_est R_gt^-1``, in degrees; with ``symmetries``, the
     smallest such angle over the object's symmetries.
 
-    ``e = arccos(clip((tr(R_est R_gt^T) - 1) / 2, -1, 1)) * 180 / pi`` (BOP's ``re``, the YCB-Video
-    toolbox's ``re``). The clipping absorbs rounding just outside ``[-1, 1]``. Like every ``arccos``
+    ``e = arccos(clip((tr(R_est R_gt^-1) - 1) / 2, -1, 1)) * 180 / pi`` (BOP's ``re``, the YCB-Video
+    toolbox's ``re``). The inverse, not the transpose: the two differ for matrices that are rotations
+    only up to rounding (``check_rotations`` accepts a drift of ``1e-3``; YCB-Video's stored poses
+    drift by ``1e-5``), and with the inverse a matrix is 0 degrees from itself. The clipping absorbs
+    rounding just outside ``[-1, 1]``. Like every ``arccos``
     form it resolves angles near 0 only to about ``1e-6`` degrees in float64 (about 0.03 degrees
     for float32 inputs, which are promoted to float64 first).
 
@@ -533,8 +547,18 @@ def rotation_error(R_est: Tensor, R_gt: Tensor, symmetries: Tensor | None = None
 
 
 def _cos_of_relative(R_a: Tensor, R_b: Tensor) -> Tensor:
-    # cos of the angle of R_a R_b^T; tr(A B^T) is the sum of the elementwise product.
-    return 0.5 * ((R_a * R_b).sum(dim=(-1, -2)) - 1.0)
+    # cos of the angle of R_a R_b^-1: the inverse, as BOP's and the YCB-Video toolbox's re, not the
+    # transpose, so that a matrix stored with rounding drift (|R^T R - I| ~ 1e-5) is 0 degrees from
+    # itself (the transpose gives sqrt(6 eps) rad, ~0.3 degrees). In closed form: R_b^-1 is the
+    # cofactor matrix C (rows: cross products of R_b's rows) transposed over det R_b, so
+    # tr(R_a R_b^-1) = sum(R_a * C) / det R_b.
+    r0, r1, r2 = R_b[..., 0, :], R_b[..., 1, :], R_b[..., 2, :]
+    C = torch.stack(
+        (torch.linalg.cross(r1, r2, dim=-1), torch.linalg.cross(r2, r0, dim=-1), torch.linalg.cross(r0, r1, dim=-1)),
+        dim=-2,
+    )
+    det = (r0 * C[..., 0, :]).sum(dim=-1)
+    return 0.5 * ((R_a * C).sum(dim=(-1, -2)) / det - 1.0)
 
 
 def _degrees_of_cos(cos: Tensor) -> Tensor:
@@ -820,7 +844,7 @@ def _evaluation_errors(
             _, idx = tree.query(q.reshape(-1, 3).cpu().numpy(), k=1, workers=_query_workers(q))
             nearest = torch.from_numpy(idx.reshape(hi - lo, P)).to(dev)
         else:
-            nearest = torch.cdist(q, points.expand(hi - lo, P, 3)).argmin(dim=-1)
+            nearest = _nearest_by_cdist(q, points)
         matched = torch.gather(posed_est, 2, nearest.unsqueeze(1).expand(-1, 3, -1))
         out["adds"][lo:hi] = _norm_cols(posed_gt - matched).mean(dim=-1)
         u_e, v_e = _project(Kc, posed_est)
