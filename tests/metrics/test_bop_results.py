@@ -89,6 +89,9 @@ def test_malformed_files(tmp_path):
     path.write_text("1,5,two,0.8,1 0 0 0 1 0 0 0 1,10 20 900,1\n")
     with pytest.raises(ValueError, match="r.csv:1: malformed number"):
         read_bop_results(path)
+    path.write_text("1,5,2,0.8,1 0 0 0 nan 0 0 0 1,10 20 inf,1\n")  # float() reads both
+    with pytest.raises(ValueError, match=r"r.csv:1: R and t must be finite, instead got 1 0 0 0 nan 0 0 0 1; 10 20 inf"):
+        read_bop_results(path)
     with pytest.raises(FileNotFoundError):
         read_bop_results(tmp_path / "missing.csv")
 
@@ -104,6 +107,8 @@ def test_bad_estimates(tmp_path):
             write_bop_results(path, [dict(estimates(1)[0], time=bad)])
     with pytest.raises(ValueError, match=r"results\[0\]\['R'\] must have shape \(3, 3\)"):
         write_bop_results(path, [dict(estimates(1)[0], R=np.eye(2))])
+    with pytest.raises(ValueError, match=r"results\[0\]\['R'\] must be rotation matrices .*entry 0 is off by 7"):
+        write_bop_results(path, [dict(estimates(1)[0], R=2 * np.eye(3))])  # BOP would score it
     with pytest.raises(ValueError, match=r"missing \['obj_id'\]"):
         write_bop_results(path, [{k: v for k, v in estimates(1)[0].items() if k != "obj_id"}])
     with pytest.raises(ValueError, match="scene_id'\\] must be a non-negative integer"):

@@ -123,14 +123,24 @@ class TestPerfectAndPerturbed:
         assert res["overall"]["auc_add"] == pytest.approx(90.0 + 10.0 / n, abs=1e-6)
         assert res["overall"]["auc_adds"] >= res["overall"]["auc_add"] - 1e-9
         assert res["overall"]["5cm5deg"] == 100.0
-        # ADD < 0.1 d: box (d ~ 0.12) fails at 1 cm, bar (d ~ 0.2) passes
+        # ADD < 0.1 d: 1 cm is below a tenth of every diameter here (box ~0.12 m, bar ~0.2 m)
         d = objects.diameters.tolist()
-        assert res["per_class"]["box"]["add_0.1d"] == (100.0 if 0.01 < 0.1 * d[0] else 0.0)
-        assert res["per_class"]["bar"]["add_0.1d"] == 100.0
+        assert min(d) > 0.1 and res["per_class"]["box"]["add_0.1d"] == res["per_class"]["bar"]["add_0.1d"] == 100.0
         # BOP MSSD: 1 cm shift = 0.01 / d of the diameter
         for k, name in enumerate(["box", "can", "bar"]):
             expected = 100 * np.mean([0.01 / d[k] < th for th in np.arange(0.05, 0.51, 0.05)])
             assert res["per_class"][name]["bop_ar_mssd"] == pytest.approx(expected)
+
+    def test_add_accuracy_threshold_is_a_tenth_of_the_diameter(self, objects):
+        # Shifts just either side of 0.1 d (ADD = the shift): the one below passes, the one above fails.
+        d_box = float(objects.diameters[0])
+        ev = PoseEvaluator(objects)
+        for k, factor in enumerate((1 - 1e-4, 1 + 1e-4)):
+            p = pose(60 + k)
+            ev.update(prediction([1], [shifted(p, (0.1 * d_box * factor, 0.0, 0.0))]), target([1], [p]))
+        np.testing.assert_allclose(ev.instance_errors()["add"], [0.1 * d_box * (1 - 1e-4), 0.1 * d_box * (1 + 1e-4)],
+                                   rtol=1e-6)
+        assert ev.compute()["per_class"]["box"]["add_0.1d"] == 50.0
 
     def test_symmetric_turn_is_free_for_adds_and_mssd_only(self, objects):
         ev = PoseEvaluator(objects)
@@ -315,6 +325,24 @@ class TestOutputs:
             evaluate(preds[:2], data, objects)
         with pytest.raises(ValueError, match="more predictions than the dataset"):
             evaluate(preds, data[:2], objects)
+
+    def test_evaluate_with_predictions_keyed_by_scene_and_image(self, objects):
+        # bop_results_to_predictions' dict, in any order: each image finds its own estimates; an
+        # image without an entry has none (its instances fail); an entry for no image is warned about.
+        data = [(torch.zeros(3, 480, 640), target(labels, poses, scene_id=2, image_id=10 + i))
+                for i, (labels, poses) in enumerate(scene(3))]
+        in_order = [prediction(labels, poses) for labels, poses in scene(3)]
+        keyed = {(2, 12): in_order[2], (2, 10): in_order[0], (2, 11): in_order[1]}
+        reference = evaluate(in_order, data, objects)["overall"]
+        assert evaluate(keyed, data, objects)["overall"] == reference
+        del keyed[(2, 11)]
+        res = evaluate(keyed, data, objects)["overall"]
+        assert res["auc_add"] == pytest.approx(100.0 * 2 / 3)
+        with pytest.warns(UserWarning, match=r"1 of the 3 predicted images are not in the dataset \(e.g. \(scene_id, "
+                                             r"image_id\) \[\(3, 10\)\]\)"):
+            evaluate({**keyed, (3, 10): in_order[1]}, data, objects)
+        with pytest.raises(ValueError, match=r"need both in every target, instead target 0 has no 'scene_id'"):
+            evaluate(keyed, [(torch.zeros(3, 480, 640), target(*scene(1)[0], image_id=10))], objects)
 
     def test_image_size_scales_mspd(self, objects):
         # The same pixel error counts twice as much on a 320-wide image as on a 640-wide one.

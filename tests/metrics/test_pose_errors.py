@@ -620,14 +620,53 @@ class TestVSD:
         # |dist_gt - dist_est| / 0.1 is about 0.3 (a little more off-axis): wrong at tau 0.2, right at 0.4.
         assert e.tolist() == [[1.0, 0.0]]
 
-    def test_occluded_estimate_is_not_penalised(self):
-        # The test depth shows an occluder in front of the right half of the GT; the estimate covers
-        # only that hidden half, so it is visible nowhere... but GT-visible pixels it covers count.
+    def test_an_estimate_in_the_occluded_part_counts_only_where_the_gt_is_visible(self):
+        # An occluder hides the right half (columns 5-7) of the GT square; the estimate, 5 cm too
+        # far, covers columns 4-7. Hidden pixels count for neither pose, except that V_est takes
+        # every GT-visible pixel the estimate covers (column 4): union = the 18 GT-visible pixels
+        # (columns 2-4), intersection = column 4's 6, whose 5 cm offset fails tau 0.02 but not 0.1.
         gt = self.square(2, 8, 1.0)[None]
+        est = self.square(4, 8, 1.05)[None]
         test = gt.clone()
         test[0, 2:8, 5:8] = 0.5  # occluder
-        e = vsd(gt, gt, test, self.K_small, delta=0.015, taus=[0.05])
-        assert e.item() == 0.0
+        e = vsd(est, gt, test, self.K_small, delta=0.015, taus=[0.02, 0.1])
+        np.testing.assert_allclose(e.numpy(), [[(6 + 12) / 18, 12 / 18]], atol=1e-12)
+
+    @staticmethod
+    def _vsd_reference(d_est, d_gt, d_test, K, delta, taus, diameter):
+        # BOP's vsd with the step cost and bop19 visibility, written out in numpy per image.
+        h, w = d_gt.shape
+        u, v = np.meshgrid(np.arange(w), np.arange(h))
+        ray = np.sqrt(((u - K[0, 2]) / K[0, 0]) ** 2 + ((v - K[1, 2]) / K[1, 1]) ** 2 + 1)
+        D_est, D_gt, D_test = d_est * ray, d_gt * ray, d_test * ray
+        vis_gt = ((D_gt - D_test <= delta) | (D_test == 0)) & (D_gt > 0)
+        vis_est = ((D_est - D_test <= delta) | (D_test == 0)) & (D_est > 0)
+        vis_est |= vis_gt & (D_est > 0)
+        inter, union = vis_gt & vis_est, vis_gt | vis_est
+        if union.sum() == 0:
+            return [1.0] * len(taus)
+        dists = np.abs(D_gt[inter] - D_est[inter]) / diameter
+        return [((dists >= tau).sum() + union.sum() - inter.sum()) / union.sum() for tau in taus]
+
+    def test_random_scenes_with_occluders_and_missing_depth_against_bop(self):
+        rng = np.random.default_rng(7)
+        K = np.array([[120.0, 0.0, 15.5], [0.0, 125.0, 11.5], [0.0, 0.0, 1.0]])
+        n, h, w = 12, 24, 32
+        blobs = lambda: rng.random((n, h, w)) < 0.5  # noqa: E731
+        d_gt = np.where(blobs(), rng.uniform(0.9, 1.1, (n, h, w)), 0.0)
+        d_est = np.where(blobs(), d_gt + rng.normal(0, 0.02, (n, h, w)) + rng.uniform(0.0, 0.05), 0.0)
+        d_est = np.where(d_est > 0, np.maximum(d_est, 0.5), 0.0)
+        d_test = d_gt + rng.normal(0, 0.005, (n, h, w)) * (d_gt > 0)
+        d_test = np.where(rng.random((n, h, w)) < 0.3, rng.uniform(0.6, 0.95, (n, h, w)), d_test)  # occluders
+        d_test = np.where(d_test == 0, rng.uniform(1.0, 1.5, (n, h, w)), d_test)  # the background
+        d_test[rng.random((n, h, w)) < 0.1] = 0.0  # missing measurements
+        diam = rng.uniform(0.1, 0.3, n)
+        taus = [0.05, 0.1, 0.2, 0.5]
+        e = vsd(*(torch.from_numpy(a) for a in (d_est, d_gt, d_test, K)), delta=0.015, taus=taus,
+                diameters=torch.from_numpy(diam))
+        ref = [self._vsd_reference(d_est[i], d_gt[i], d_test[i], K, 0.015, taus, diam[i]) for i in range(n)]
+        np.testing.assert_allclose(e.numpy(), ref, atol=1e-12)
+        assert 0.05 < float(e.min()) and float(e.max()) < 0.95  # neither trivially 0 nor 1
 
     def test_shapes_are_checked(self):
         d = torch.zeros(1, 4, 4, dtype=torch.float64)

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchvision_pose._checks import check_rotations
 from torchvision_pose.objects import ObjectSet
 
 __all__ = [
@@ -107,6 +108,7 @@ def write_bop_results(path: str | os.PathLike, results: Iterable[Mapping[str, An
         if not math.isfinite(score):
             raise ValueError(f"{where}['score'] must be finite, instead got {score}")
         R = _as_array(res["R"], (3, 3), f"{where}['R']")
+        check_rotations(torch.from_numpy(R)[None], f"{where}['R']")  # BOP would score any matrix
         t_mm = _as_array(res["t"], (3,), f"{where}['t']") * 1000.0
         depths.append(float(np.linalg.norm(t_mm)))
         run_time = res.get("time", -1.0)
@@ -195,6 +197,10 @@ def read_bop_results(path: str | os.PathLike) -> list[dict[str, Any]]:
                 raise ValueError(
                     f"{path}:{line_no}: R must have 9 values and t 3 values, instead got {len(R)} and {len(t)}"
                 )
+            bad = [k for k, v in (("score", [row["score"]]), ("R", R), ("t", t)) if not all(map(math.isfinite, v))]
+            if bad:  # float() reads "nan" and "inf"
+                raise ValueError(f"{path}:{line_no}: {' and '.join(bad)} must be finite, instead got "
+                                 f"{'; '.join(fields[i] for i, k in ((3, 'score'), (4, 'R'), (5, 't')) if k in bad)}")
             row["R"] = torch.tensor(R, dtype=torch.float64).reshape(3, 3)
             row["t"] = torch.tensor(t, dtype=torch.float64) / 1000.0
             out.append(row)

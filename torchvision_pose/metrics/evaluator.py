@@ -751,6 +751,14 @@ def _pose_rcnn_predictor(model: Any) -> Callable[[list[Tensor], list[Tensor]], A
     return lambda images, Ks: model(images, intrinsics=Ks)
 
 
+def _no_estimate(target: Mapping[str, Any]) -> dict[str, Tensor]:
+    """The prediction of an image without any estimate, on the target's device."""
+    dev = target["labels"].device if isinstance(target.get("labels"), Tensor) else None
+    f64 = dict(dtype=torch.float64, device=dev)
+    return {"labels": torch.zeros(0, dtype=torch.long, device=dev), "scores": torch.zeros(0, **f64),
+            "rotations": torch.zeros(0, 3, 3, **f64), "translations": torch.zeros(0, 3, **f64)}
+
+
 def evaluate(
     model_or_predictions: (
         Callable[[list[Tensor], list[Tensor]], Sequence[Mapping[str, Tensor]]] | Iterable[Mapping[str, Tensor]]
@@ -768,13 +776,17 @@ def evaluate(
     Model-agnostic: ``model_or_predictions`` is either a callable mapping a list of images and a
     list of their ``(3, 3)`` intrinsics to a list of prediction dicts (wrap a model as
     ``lambda images, Ks: model(images, [{"intrinsics": K} for K in Ks])`` if it takes them in
-    targets; put it in eval mode first), or an iterable of prediction dicts, one per image, in the
-    dataset's order. A :class:`~torchvision_pose.models.PoseRCNN` needs no wrapper: it is called
+    targets; put it in eval mode first), an iterable of prediction dicts, one per image, in the
+    dataset's order, or a mapping from ``(scene_id, image_id)`` to an image's prediction dict (what
+    :func:`~torchvision_pose.metrics.bop_results_to_predictions` returns), looked up by the targets'
+    ``scene_id`` and ``image_id``: an image without an entry has no estimate (its instances are
+    failures, as BOP scores them), an entry no image has is warned about. A :class:`~torchvision_pose.models.PoseRCNN` needs no wrapper: it is called
     as ``model(images, intrinsics=Ks)`` (in eval mode; one in training mode is refused). Targets
     lacking ``image_size`` get it from the image's shape ``(C, H, W)``.
 
     Args:
-        model_or_predictions: the predictor or the predictions.
+        model_or_predictions: the predictor, the predictions in the dataset's order, or the
+            predictions keyed by ``(scene_id, image_id)``.
         dataset: iterable of ``(image (C, H, W), target dict)``.
         objects: the object set.
         batch_size: images per predictor call.
@@ -827,6 +839,21 @@ def evaluate(
                 flush()
         if batch:
             flush()
+    elif isinstance(model_or_predictions, Mapping):
+        used = set()
+        for i, (image, target) in enumerate(dataset):
+            missing = [k for k in ("scene_id", "image_id") if k not in target]
+            if missing:
+                raise ValueError(f"predictions keyed by (scene_id, image_id) need both in every target, instead "
+                                 f"target {i} has no {' or '.join(repr(k) for k in missing)}")
+            key = (int(target["scene_id"]), int(target["image_id"]))
+            used.add(key)
+            pred = model_or_predictions.get(key)
+            ev.update(_no_estimate(target) if pred is None else pred, with_size(image, target))
+        unused = sorted(set(model_or_predictions) - used)
+        if unused:
+            warnings.warn(f"{len(unused)} of the {len(model_or_predictions)} predicted images are not in the dataset "
+                          f"(e.g. (scene_id, image_id) {unused[:3]}): another split, or a subset of it?", stacklevel=2)
     else:
         preds_iter = iter(model_or_predictions)
         for i, (image, target) in enumerate(dataset):
