@@ -102,8 +102,19 @@ class TestYcbvAuc:
             ycbv_auc([-0.1])
         with pytest.raises(ValueError, match=r"errors must have shape \(N,\)"):
             ycbv_auc(np.zeros((2, 2)))
-        with pytest.raises(ValueError, match="max_threshold must be a positive number"):
-            ycbv_auc([0.1], max_threshold=0)
+        for bad in (0, True, float("inf"), float("nan"), "0.1"):  # True read as 1 m before
+            with pytest.raises(ValueError, match=r"max_threshold must be a finite number > 0, instead got"):
+                ycbv_auc([0.1], max_threshold=bad)
+
+    def test_thresholds_and_limits_of_the_accuracies_are_checked(self):
+        with pytest.raises(ValueError, match=r"thresholds must not hold NaN"):
+            accuracy_curve([0.01], [0.0, float("nan")])  # NaN compared as 100 % before
+        with pytest.raises(ValueError, match=r"factor must be a finite number > 0, instead got -0.1"):
+            add_accuracy([0.01], [0.1], factor=-0.1)
+        with pytest.raises(ValueError, match=r"max_degrees must be a finite number > 0, instead got True"):
+            rete_accuracy([1.0], [0.01], max_degrees=True)
+        with pytest.raises(ValueError, match=r"max_pixels must be a finite number > 0, instead got 0"):
+            projection_accuracy([1.0], max_pixels=0)
 
 
 class TestAccuracies:

@@ -382,6 +382,12 @@ class TestOutputs:
 
 
 class TestBadInput:
+    @pytest.mark.parametrize("option", ["auc_max_threshold", "vsd_delta"])
+    def test_thresholds_are_checked_at_construction(self, objects, option):
+        for bad in (True, -0.015, float("nan")):  # a negative vsd_delta failed only in compute()
+            with pytest.raises(ValueError, match=rf"{option} must be a finite number > 0, instead got"):
+                PoseEvaluator(objects, **{option: bad})
+
     def test_missing_key(self, objects):
         ev = PoseEvaluator(objects)
         t = target([1], [pose(0)])

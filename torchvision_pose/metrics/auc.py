@@ -101,6 +101,15 @@ def _thresholds(value: Any, n: int, name: str) -> np.ndarray:
     return a
 
 
+def _positive(value: Any, name: str) -> float:
+    """A finite number > 0 (``True`` is no threshold of 1 m)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not (
+        0 < value < math.inf
+    ):
+        raise ValueError(f"{name} must be a finite number > 0, instead got {value!r}")
+    return float(value)
+
+
 def _empty(what: str) -> float:
     warnings.warn(f"{what} of an empty set of instances is undefined: returning nan", RuntimeWarning, stacklevel=3)
     return math.nan
@@ -147,8 +156,7 @@ def ycbv_auc(errors: Tensor | np.ndarray | Sequence[float], *, max_threshold: fl
         50.0
     """
     d = _as_errors(errors)
-    if not (isinstance(max_threshold, (int, float)) and max_threshold > 0):
-        raise ValueError(f"max_threshold must be a positive number, instead got {max_threshold!r}")
+    max_threshold = _positive(max_threshold, "max_threshold")
     n = d.size
     if n == 0:
         return _empty("ycbv_auc")
@@ -183,6 +191,8 @@ def accuracy_curve(
     """
     d = _as_errors(errors)
     th = np.asarray(thresholds, dtype=np.float64).reshape(-1)
+    if np.isnan(th).any():
+        raise ValueError(f"thresholds must not hold NaN, instead got {th.tolist()[:5]}")
     if d.size == 0:
         _empty("accuracy_curve")
         return np.full(th.shape, np.nan)
@@ -235,7 +245,7 @@ def add_accuracy(
     if d.size == 0:
         return _empty("add_accuracy")
     diam = _thresholds(diameters, d.size, "diameters")
-    return 100.0 * float(np.mean(d < factor * diam))
+    return 100.0 * float(np.mean(d < _positive(factor, "factor") * diam))
 
 
 def rete_accuracy(
@@ -262,6 +272,7 @@ def rete_accuracy(
         raise ValueError(
             f"rotation_errors and translation_errors must have the same shape, instead got {r.shape} and {t.shape}"
         )
+    max_degrees, max_translation = _positive(max_degrees, "max_degrees"), _positive(max_translation, "max_translation")
     if r.size == 0:
         return _empty("rete_accuracy")
     return 100.0 * float(np.mean((r < max_degrees) & (t < max_translation)))
@@ -275,6 +286,7 @@ def projection_accuracy(errors: Tensor | np.ndarray | Sequence[float], *, max_pi
         50.0
     """
     d = _as_errors(errors)
+    max_pixels = _positive(max_pixels, "max_pixels")
     if d.size == 0:
         return _empty("projection_accuracy")
     return 100.0 * float(np.mean(d < max_pixels))
