@@ -382,6 +382,24 @@ class TestOutputs:
 
 
 class TestBadInput:
+    def test_predictions_in_other_units_than_the_targets_warn_once(self, objects):
+        ev = PoseEvaluator(objects)
+        labels, poses = scene(1)[0]
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            ev.update(prediction(labels, [shifted(p) for p in poses]), target(labels, poses))
+        in_mm = [(R, 1000.0 * t) for R, t in poses]
+        with pytest.warns(UserWarning, match=r"\['translations'\] are 1e\+03 times as far from the camera as the "
+                                             r"targets'.*different units \(millimetres and metres\)\?"):
+            ev.update(prediction(labels, in_mm), target(labels, poses, image_id=1))
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # once per evaluator
+            ev.update(prediction(labels, in_mm), target(labels, poses, image_id=2))
+        nan_box = prediction(labels, poses)
+        nan_box["boxes"][0, 0] = float("nan")
+        with pytest.raises(ValueError, match=r"\['boxes'\] must be finite"):
+            ev.update(nan_box, target(labels, poses, image_id=3))
+
     @pytest.mark.parametrize("option", ["auc_max_threshold", "vsd_delta"])
     def test_thresholds_are_checked_at_construction(self, objects, option):
         for bad in (True, -0.015, float("nan")):  # a negative vsd_delta failed only in compute()

@@ -193,6 +193,7 @@ class PoseEvaluator:
         self._images: list[dict[str, Any]] = []
         self._keys: set[tuple[int, int]] = set()
         self._warned_units = False
+        self._warned_prediction_units = False
         self._result: dict[str, Any] | None = None
         self._instances: dict[str, Any] | None = None
 
@@ -326,6 +327,7 @@ class PoseEvaluator:
             pboxes = check_tensor(pred["boxes"], f"{p}['boxes']")
             check_shape(pboxes, ("N", 4), f"{p}['boxes']")
             check_floating(pboxes, f"{p}['boxes']")
+            check_finite(pboxes, f"{p}['boxes']")  # a NaN box matches nothing by overlap, silently
             _rows(pboxes, E, f"{p}['boxes']")
 
         if G and not self._warned_units:
@@ -333,6 +335,15 @@ class PoseEvaluator:
             depth_m = float(t.detach().cpu().double().norm(dim=-1).median())
             if _pe._warn_on_size_over_depth(float(diam.double().median()), depth_m, "the object set's points"):
                 self._warned_units = True
+        if G and E and not self._warned_prediction_units:
+            # Every estimate 1000x off (a BOP CSV's millimetres read as metres) scores 0 everywhere.
+            est_m = float(pt.detach().cpu().double().norm(dim=-1).median())
+            gt_m = float(t.detach().cpu().double().norm(dim=-1).median())
+            if gt_m > 0 and not 0.01 <= est_m / gt_m <= 100:
+                warnings.warn(f"{p}['translations'] are {est_m / gt_m:.3g} times as far from the camera as the "
+                              f"targets' (median {est_m:.4g} against {gt_m:.4g}): predictions and targets in "
+                              "different units (millimetres and metres)?", stacklevel=3)
+                self._warned_prediction_units = True
 
         def cpu(x: Tensor | None, dtype: torch.dtype = torch.float64) -> Tensor | None:
             return None if x is None else x.detach().to("cpu", dtype)
