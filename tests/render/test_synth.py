@@ -163,6 +163,20 @@ class TestDeterminismAndResume:
         assert (r.num_rendered, r.num_skipped) == (NUM, 0)
         assert len(_json(scene / "scene_gt.json")) == NUM
 
+    def test_a_complete_split_is_resumed_without_writing_anything(self, dataset, tmp_path):
+        # Every rank of a training run checks its data this way; a read-only copy must do.
+        root, _ = dataset
+        copy = tmp_path / "ds"
+        shutil.copytree(root, copy)
+        stamps = {p: p.stat().st_mtime_ns for p in copy.rglob("*")}
+        for p in copy.rglob("*"):
+            if p.is_file():
+                os.utime(p, ns=(1, 1))
+        r = generate_bop_dataset(copy, demo_meshes(), **SETTINGS)
+        assert (r.num_rendered, r.num_skipped) == (0, NUM)
+        assert sorted(copy.rglob("*")) == sorted(stamps)  # no file added
+        assert all(p.stat().st_mtime_ns == 1 for p in copy.rglob("*") if p.is_file())  # none rewritten
+
     def test_resume_with_fewer_images_than_the_split_holds_is_refused(self, dataset, tmp_path):
         # Asked for fewer images than are there, resuming would keep them all: a training run
         # given --synthetic-images 2 would train on NUM images while recording 2.
@@ -373,6 +387,23 @@ class TestEdgeCases:
                 generate_bop_dataset(tmp_path / "table", meshes, sampler="tabletop", **kw)
         finally:
             faulthandler.cancel_dump_traceback_later()
+
+    def test_a_draw_that_fails_names_its_image(self, tmp_path, monkeypatch):
+        # Image n is drawn from (seed, n) alone, so a draw that fails fails on every resume too.
+        import torchvision_pose.render.synth as synth
+
+        calls = []
+        full = synth.SAMPLERS["full"]
+
+        def fails_on_image_1(*args, **kwargs):
+            calls.append(1)
+            if len(calls) == 3:  # image 0's check before writing, image 0, image 1
+                raise ValueError("no spot for the objects")
+            return full(*args, **kwargs)
+
+        monkeypatch.setitem(synth.SAMPLERS, "full", fails_on_image_1)
+        with pytest.raises(ValueError, match=r"image 1 \(scene 0, im_id 1\) of seed 3 cannot be drawn: no spot"):
+            generate_bop_dataset(tmp_path / "d", demo_meshes(["can"]), sampler="full", **{**SETTINGS, "num_images": 2})
 
     def test_sampler_options_as_tuples_and_numpy_numbers_resume(self, tmp_path):
         kw = {**SETTINGS, "num_images": 1, "sampler_options": {"elevation_deg": (30.0, 60.0),

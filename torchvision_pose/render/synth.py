@@ -220,7 +220,11 @@ class _ImageWriter:
         cfg = self.cfg
         W, H = cfg["width"], cfg["height"]
         scene_id, im_id = divmod(n, cfg["images_per_scene"])
-        scene = _draw_scene(cfg, self.scene_objects, self.K, self.backgrounds, n)
+        try:
+            scene = _draw_scene(cfg, self.scene_objects, self.K, self.backgrounds, n)
+        except ValueError as e:  # the same draw fails on every resume: say which one
+            raise ValueError(f"image {n} (scene {scene_id}, im_id {im_id}) of seed {cfg['seed']} cannot be drawn: "
+                             f"{e}") from e
         out = self.renderer.render(scene, silhouettes=True)
         jobs: list = []
         record = _write_image_files(
@@ -781,7 +785,6 @@ def generate_bop_dataset(
     object_set = _object_set(meshes, unit)  # also checks that the unit is plausible
     scene_objects = [SceneObject.from_mesh(m, rest_poses=sampler == "tabletop") for m in meshes]
     root = Path(out_dir)
-    _check_writable(root)
     split_dir = root / split
 
     cfg = {
@@ -840,6 +843,7 @@ def generate_bop_dataset(
     if not replace_models:
         _check_models(root, meshes)
     if not resume:
+        _check_writable(root)
         # Every check passed: nothing was removed before. Whole scene folders go (a scene the new
         # split does not reach would be left without annotations; an image of another extension,
         # png before jpg, would be read with the new ones).
@@ -868,6 +872,14 @@ def generate_bop_dataset(
                       f"generator (this one writes {cfg['format']}); its images stay as they were drawn then",
                       stacklevel=2)
         cfg["format"] = other_format
+    unmerged = any((split_dir / f"{s:06d}" / _PARTS).is_dir() for s in done)
+    recorded = all(p.is_file() for p in (manifest_path, root / "camera.json", root / "models" / "models_info.json"))
+    if resume and not todo and not unmerged and recorded:
+        # Complete, with the same settings: nothing is written (every rank of a training run checks
+        # its data so; a dataset on a read-only mount is used as it is).
+        return SynthResult(root=root, split_dir=split_dir, num_images=num_images, num_rendered=0,
+                           num_skipped=num_images, backend=backend, objects=object_set)
+    _check_writable(root)
 
     render_meshes = [RenderMesh.from_trimesh(m) for m in meshes]
     obj_ids = [int(m.metadata["obj_id"]) for m in meshes]
