@@ -388,6 +388,15 @@ class TestEdgeCases:
         finally:
             faulthandler.cancel_dump_traceback_later()
 
+    def test_a_texture_without_one_uv_per_vertex_is_used_without_texture_and_said_so(self, tmp_path):
+        can = demo_meshes(["can"])[0]
+        can.visual.uv = can.visual.uv[:-1]
+        with pytest.warns(RuntimeWarning, match=r"mesh 'can' has a texture image but \d+ texture coordinates for "
+                                                r"its \d+ vertices: it is used without its texture"):
+            generate_bop_dataset(tmp_path / "d", [can], **{**SETTINGS, "num_images": 1, "objects_per_image": (1, 1)})
+        assert not (tmp_path / "d" / "models" / "obj_000001.png").exists()
+        assert "TextureFile" not in (tmp_path / "d" / "models" / "obj_000001.ply").read_bytes()[:400].decode("latin1")
+
     def test_a_draw_that_fails_names_its_image(self, tmp_path, monkeypatch):
         # Image n is drawn from (seed, n) alone, so a draw that fails fails on every resume too.
         import torchvision_pose.render.synth as synth

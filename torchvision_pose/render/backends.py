@@ -105,8 +105,8 @@ class RenderMesh:
         elif kind == "face":
             colors = np.repeat(np.asarray(visual.face_colors, dtype=np.float32)[:, None, :3] / 255.0, 3, axis=1)
         elif kind == "texture":
-            image = _material_image(visual.material)
-            if image is not None and visual.uv is not None and len(visual.uv) == len(verts):
+            image = _mesh_texture(mesh)
+            if image is not None:
                 texture = image
                 uvs = np.asarray(visual.uv, dtype=np.float32)[faces]
                 colors = np.ones((F, 3, 3), dtype=np.float32)
@@ -118,6 +118,25 @@ class RenderMesh:
             texture=texture,
             bounds=np.stack([verts.min(0), verts.max(0)]),
         )
+
+
+def _mesh_texture(mesh: trimesh.Trimesh) -> np.ndarray | None:
+    """A textured mesh's ``(H, W, 3)`` ``uint8`` RGB image, or ``None`` when the mesh has none or
+    cannot use it (no texture coordinates, or not one per vertex: it is then rendered and written
+    without texture, with a warning)."""
+    visual = mesh.visual
+    if getattr(visual, "kind", None) != "texture":
+        return None
+    image = _material_image(visual.material)
+    if image is None:
+        return None
+    n_uv = 0 if visual.uv is None else len(visual.uv)
+    if n_uv != len(mesh.vertices):
+        warnings.warn(f"mesh {mesh.metadata.get('name', '')!r} has a texture image but {n_uv} texture coordinates "
+                      f"for its {len(mesh.vertices)} vertices: it is used without its texture", RuntimeWarning,
+                      stacklevel=3)
+        return None
+    return image
 
 
 def _material_image(material) -> np.ndarray | None:

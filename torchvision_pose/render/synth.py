@@ -55,7 +55,7 @@ import numpy as np
 import trimesh
 
 from torchvision_pose._files import atomic_write_text
-from torchvision_pose.render.backends import BACKENDS, RenderMesh, _material_image, create_renderer
+from torchvision_pose.render.backends import BACKENDS, RenderMesh, _mesh_texture, create_renderer
 from torchvision_pose.render.backgrounds import ImageFolder
 from torchvision_pose.render.meshes import (
     UNITS,
@@ -519,7 +519,7 @@ def _write_models(root: Path, meshes: list[trimesh.Trimesh], *, replace: bool = 
         mm = scale_mesh(m, 1000.0)
         stem = f"obj_{int(m.metadata['obj_id']):06d}"
         texture_file = None
-        image = _material_image(mm.visual.material) if getattr(mm.visual, "kind", None) == "texture" else None
+        image = _mesh_texture(mm)
         if image is not None:
             texture_file = f"{stem}.png"
             ok, png = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
