@@ -397,6 +397,16 @@ class TestEdgeCases:
         assert not (tmp_path / "d" / "models" / "obj_000001.png").exists()
         assert "TextureFile" not in (tmp_path / "d" / "models" / "obj_000001.ply").read_bytes()[:400].decode("latin1")
 
+    def test_the_files_are_flushed_before_the_scene_files_list_them(self, tmp_path, monkeypatch):
+        import torchvision_pose.render.synth as synth
+
+        events = []
+        merge = synth._merge_scene
+        monkeypatch.setattr(synth.os, "sync", lambda: events.append("sync"), raising=False)
+        monkeypatch.setattr(synth, "_merge_scene", lambda d: (events.append("merge"), merge(d)))
+        generate_bop_dataset(tmp_path / "d", demo_meshes(["can"]), **{**SETTINGS, "num_images": 2})
+        assert events and events[0] == "sync" and "merge" in events
+
     def test_a_draw_that_fails_names_its_image(self, tmp_path, monkeypatch):
         # Image n is drawn from (seed, n) alone, so a draw that fails fails on every resume too.
         import torchvision_pose.render.synth as synth

@@ -567,6 +567,14 @@ def _read_part(path: Path) -> dict | None:
     return None
 
 
+def _sync_files() -> None:
+    """Flush the images and records written so far to disk before the scene files that list them
+    (fsynced) are replaced: after a power cut no image is listed as finished with its file empty."""
+    sync = getattr(os, "sync", None)  # POSIX
+    if sync is not None:
+        sync()
+
+
 def _merge_scene(scene_dir: Path) -> None:
     parts_dir = scene_dir / _PARTS
     part_files = sorted(parts_dir.glob("*.json")) if parts_dir.is_dir() else []
@@ -907,6 +915,7 @@ def generate_bop_dataset(
         touched.add(rec["scene_id"])
         bar.update(1)
         if (bar.n - skipped) % _FLUSH_EVERY == 0:
+            _sync_files()
             for s in sorted(touched):
                 _merge_scene(split_dir / f"{s:06d}")
 
@@ -936,6 +945,8 @@ def generate_bop_dataset(
     finally:
         if bar is not None:
             bar.close()
+        if touched:
+            _sync_files()
         for s in sorted(touched | set(done)):
             _merge_scene(split_dir / f"{s:06d}")
 
