@@ -308,7 +308,10 @@ def adds(R_est: Tensor, t_est: Tensor, R_gt: Tensor, t_gt: Tensor, points: Tenso
     The distance is invariant to a rigid motion of both point sets, so the ground-truth points are
     moved into the estimate's model frame, ``q' = R_est^T (R_gt p + t_gt - t_est)``, and searched
     among the untransformed model points: with a shared ``(P, 3)`` point set, one search structure
-    serves all ``N`` rows.
+    serves all ``N`` rows. The motion is exact for an orthonormal ``R_est``; a matrix with rounding
+    drift ``eps`` (``check_rotations`` accepts ``1e-3``) may pick a point whose distance is larger than
+    the nearest one's by about ``eps`` times the object's size (the distance itself is then computed
+    in the camera frame).
 
     Args:
         R_est, t_est: estimated poses, ``(N, 3, 3)`` and ``(N, 3)``.
