@@ -250,6 +250,17 @@ class TestBadInput:
             ds = BOPDataset(root, objects=bop_objects, skip_invalid=True)
         assert ds.image_ids == [(3, 0)] and ds.report.invalid["malformed scene file"] == 1
 
+    def test_a_transform_error_is_raised_not_skipped(self, bop_dataset, bop_objects):
+        # skip_invalid skips unreadable files, not a transform's refusal (which banned the image
+        # for the rest of the run before).
+        def refuses(image, target):
+            raise ValueError("this transform refuses the sample")
+
+        ds = BOPDataset(bop_dataset[0], objects=bop_objects, skip_invalid=True, transforms=refuses)
+        with pytest.raises(ValueError, match="this transform refuses the sample"):
+            ds[0]
+        assert not ds._bad and "unreadable sample" not in ds.report.invalid
+
     def test_obj_id_without_model(self, tmp_path, bop_dataset, bop_objects):
         root = _copy(bop_dataset, tmp_path)
         _edit_json(os.path.join(root, "test", "000003", "scene_gt.json"), lambda d: d["0"][0].update(obj_id=7))

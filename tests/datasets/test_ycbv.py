@@ -12,6 +12,7 @@ import scipy.io
 import torch
 
 from torchvision_pose.datasets import YCBV_SYMMETRIC_OBJECTS, YCBVideoDataset, ycbv_objects
+from torchvision_pose.objects import ObjectSet
 
 
 @pytest.fixture(scope="module")
@@ -231,8 +232,61 @@ class TestSynthetic:
     def test_class_index_outside_objects(self, synthetic):
         root, vdir = synthetic
         _write_frame(vdir, 1, [1, 4])
-        with pytest.raises(ValueError, match=r"field 'cls_indexes' has class indices \[4\] outside \[1, 3\]"):
+        with pytest.raises(ValueError, match=r"field 'cls_indexes' has class indices \[4\] that are not among the "
+                                             r"objects' obj_ids \[1, 2, 3\]"):
             YCBVideoDataset(root)[0]
+
+    def test_labels_follow_the_order_of_a_custom_object_set(self, synthetic):
+        # A set of the same objects in another order (obj_ids are the class indices): labels are
+        # positions in the set, obj_ids stay the class indices, file boxes are found by name.
+        root, _ = synthetic
+        objs = YCBVideoDataset(root).objects
+        order = [2, 0, 1]  # c_obj, a_obj, b_obj
+        custom = ObjectSet([objs.names[i] for i in order], objs.points[order], obj_ids=objs.obj_ids[order])
+        for box in ("label", "file"):
+            _, target = YCBVideoDataset(root, objects=custom, box=box)[0]  # classes 1 and 3
+            assert target["obj_ids"].tolist() == [1, 3]
+            assert target["labels"].tolist() == [2, 1]
+            assert [custom.names[k - 1] for k in target["labels"].tolist()] == ["a_obj", "c_obj"]
+
+    @pytest.mark.parametrize("where", ["rotation", "translation", "box"])
+    def test_nan_in_a_pose_or_box_file_is_refused(self, synthetic, where):
+        root, vdir = synthetic
+        poses = np.stack([np.concatenate([np.eye(3), [[0.0], [0.0], [0.5]]], 1)] * 2, axis=2)
+        if where == "rotation":
+            poses[:, :3, 1] = np.nan  # max(nan, ...) compared as no error before
+        elif where == "translation":
+            poses[2, 3, 1] = np.nan
+        _write_frame(vdir, 1, [1, 3], poses=poses)
+        if where == "box":
+            with open(os.path.join(vdir, "000001-box.txt"), "a") as f:
+                f.write("b_obj nan 1 5 5\n")
+        match = {"rotation": r"field 'poses'\[:, :3, 1\] is not a rotation matrix \(off by nan\)",
+                 "translation": r"field 'poses'\[:, 3, 1\] \(a translation\) must be finite, instead got \[0.0, 0.0, nan\]",
+                 "box": r"000001-box.txt: line 3 must be a finite box with x2 > x1 and y2 > y1, instead got 'b_obj nan"}
+        with pytest.raises(ValueError, match=match[where]):
+            YCBVideoDataset(root, box="file" if where == "box" else "label")[0]
+
+    def test_a_transform_error_is_raised_not_skipped(self, synthetic):
+        # skip_invalid skips unreadable files; a transform's error is the transform's (before, it
+        # banned the frame for the rest of the run, a random transform's now and then).
+        root, _ = synthetic
+
+        def flaky(image, target):
+            raise ValueError("this transform refuses the sample")
+
+        ds = YCBVideoDataset(root, skip_invalid=True, transforms=flaky)
+        with pytest.raises(ValueError, match="this transform refuses the sample"):
+            ds[0]
+        assert ds.report.invalid == {} and not ds._bad
+
+    def test_filtered_instances_are_counted_once_per_frame(self, synthetic):
+        root, vdir = synthetic
+        cv2.imwrite(os.path.join(vdir, "000002-label.png"), np.zeros((SH, SW), np.uint8))
+        ds = YCBVideoDataset(root, ["0007/000002"])
+        for _ in range(3):  # three epochs
+            ds[0]
+        assert ds.report.filtered == {"no visible pixels": 1}
 
     def test_depth_needs_factor(self, synthetic):
         root, vdir = synthetic

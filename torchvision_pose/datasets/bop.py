@@ -551,6 +551,13 @@ class BOPDataset(torch.utils.data.Dataset):
         if not -n <= index < n:
             raise IndexError(f"index {index} is out of range for a dataset of {n} images")
         index %= n
+        return self._transformed(*self._read(index))
+
+    def _read(self, index: int) -> tuple[Tensor, dict[str, Any]]:
+        """The sample as the files give it; with ``skip_invalid``, the next readable one. Only file
+        errors are skipped: an error of ``transforms`` is the transform's, raised as it is (a
+        random transform failing now and then must not ban its images for the rest of training)."""
+        n = len(self._frames)
         if not self.skip_invalid:
             return self._load(self._frames[index])
         # A sample found broken while decoding is reported and replaced by the next loadable one,
@@ -566,7 +573,7 @@ class BOPDataset(torch.utils.data.Dataset):
                 self._bad.add(i)
                 self.report.add_invalid("unreadable sample", str(e))
                 warnings.warn(f"BOPDataset: skipping item {i} ({e}); loading the next item instead",
-                              RuntimeWarning, stacklevel=2)
+                              RuntimeWarning, stacklevel=3)
         raise RuntimeError(f"BOPDataset: every one of the {n} items failed to load; see .report")
 
     def _load(self, f: _Frame) -> tuple[Tensor, dict[str, Any]]:
@@ -610,6 +617,9 @@ class BOPDataset(torch.utils.data.Dataset):
                     )
                 masks[i] = torch.from_numpy(m > 0)
             target["masks"] = masks
+        return image, target
+
+    def _transformed(self, image: Tensor, target: dict[str, Any]) -> tuple[Tensor, dict[str, Any]]:
         if self.transforms is not None:
             image, target = self.transforms(image, target)
         return image, target

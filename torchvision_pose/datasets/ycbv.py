@@ -154,7 +154,8 @@ class YCBVideoDataset(torch.utils.data.Dataset):
     Args:
         root: the dataset folder (``root/data/VVVV`` or ``root/VVVV``, ``root/data_syn``, and
             ``root/models``).
-        image_set: ``None`` for every video frame found (``data_syn`` not included); ``"data_syn"``
+        image_set: ``None`` for every video frame found (``data_syn`` not included; the test videos
+            0048-0059, which ``keyframe.txt`` samples, included: train on ``image_sets/train.txt``); ``"data_syn"``
             for every frame of ``root/data_syn``; a path to a list file such as
             ``image_sets/keyframe.txt`` (one ``VVVV/NNNNNN`` or ``data_syn/NNNNNN`` per line,
             relative to ``root`` or absolute); or a list of such strings.
@@ -164,7 +165,7 @@ class YCBVideoDataset(torch.utils.data.Dataset):
         load_depth, load_masks: add ``depth`` / ``masks``.
         transforms: a callable ``(image, target) -> (image, target)`` applied last.
         skip_invalid: drop broken frames and instances (recorded in :attr:`report`, with a
-            warning) instead of raising.
+            warning) instead of raising. Errors of ``transforms`` are raised all the same.
         num_points: passed to :func:`ycbv_objects` when ``objects`` is ``None``.
 
     Example:
@@ -215,7 +216,10 @@ class YCBVideoDataset(torch.utils.data.Dataset):
             raise TypeError(f"objects must be an ObjectSet, instead got {type(objects).__name__}")
         self.objects = objects
         self.classes: list[str] = list(objects.names)
-        self._class_index = {name: i + 1 for i, name in enumerate(self.classes)}
+        # meta.mat's cls_indexes are YCB-Video class indices, the objects' obj_ids; a label is the
+        # object's position in the ObjectSet (+1), whatever order a custom set has.
+        self._label_of = {int(o): k + 1 for k, o in enumerate(objects.obj_ids.tolist())}
+        self._counted: set[tuple[int, int]] = set()  # frames whose filtered instances the report holds
 
         needed = ["color", "meta"]
         if box == "label" or load_masks:
@@ -320,6 +324,13 @@ class YCBVideoDataset(torch.utils.data.Dataset):
         if not -n <= index < n:
             raise IndexError(f"index {index} is out of range for a dataset of {n} frames")
         index %= n
+        return self._transformed(*self._read(index))
+
+    def _read(self, index: int) -> tuple[Tensor, dict[str, Any]]:
+        """The sample as the files give it; with ``skip_invalid``, the next readable one. Only file
+        errors are skipped: an error of ``transforms`` is the transform's, raised as it is (a
+        random transform failing now and then must not ban its frames for the rest of training)."""
+        n = len(self._frames)
         if not self.skip_invalid:
             return self._load(*self._frames[index])
         for step in range(n):
@@ -332,7 +343,7 @@ class YCBVideoDataset(torch.utils.data.Dataset):
                 self._bad.add(i)
                 self.report.add_invalid("unreadable sample", str(e))
                 warnings.warn(f"YCBVideoDataset: skipping item {i} ({e}); loading the next item instead",
-                              RuntimeWarning, stacklevel=2)
+                              RuntimeWarning, stacklevel=3)
         raise RuntimeError(f"YCBVideoDataset: every one of the {n} items failed to load; see .report")
 
     def _read_meta(self, path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float | None]:
@@ -346,10 +357,10 @@ class YCBVideoDataset(torch.utils.data.Dataset):
         if poses.shape[:2] != (3, 4) or poses.ndim != 3 or poses.shape[2] != len(cls):
             raise ValueError(f"{path}: field 'poses' must have shape (3, 4, {len(cls)}) to match "
                              f"'cls_indexes', instead got {meta['poses'].shape}")
-        bad = [int(c) for c in cls if not 1 <= c <= len(self.classes)]
+        bad = [int(c) for c in cls if int(c) not in self._label_of]
         if bad:
-            raise ValueError(f"{path}: field 'cls_indexes' has class indices {bad} outside "
-                             f"[1, {len(self.classes)}] (the objects)")
+            raise ValueError(f"{path}: field 'cls_indexes' has class indices {bad} that are not among the "
+                             f"objects' obj_ids {sorted(self._label_of)}")
         K = meta["intrinsic_matrix"].astype(np.float64)
         if K.shape != (3, 3):
             raise ValueError(f"{path}: field 'intrinsic_matrix' must have shape (3, 3), instead got {K.shape}")
@@ -359,9 +370,14 @@ class YCBVideoDataset(torch.utils.data.Dataset):
             raise ValueError(f"{path}: {e}") from None
         R = poses[:, :3, :].transpose(2, 0, 1)
         for i, Ri in enumerate(R):
-            err = float(max(np.abs(Ri.T @ Ri - np.eye(3)).max(), abs(np.linalg.det(Ri) - 1)))
-            if err > ROTATION_ATOL:
+            finite = np.isfinite(Ri).all()
+            err = float(max(np.abs(Ri.T @ Ri - np.eye(3)).max(), abs(np.linalg.det(Ri) - 1))) if finite else np.nan
+            if not err <= ROTATION_ATOL:  # NaN too
                 raise ValueError(f"{path}: field 'poses'[:, :3, {i}] is not a rotation matrix (off by {err:.3g})")
+        if not np.isfinite(poses[:, 3, :]).all():
+            i = int(np.flatnonzero(~np.isfinite(poses[:, 3, :]).all(axis=0))[0])
+            raise ValueError(f"{path}: field 'poses'[:, 3, {i}] (a translation) must be finite, instead got "
+                             f"{poses[:, 3, i].tolist()}")
         factor = None
         if self.load_depth:
             f = np.asarray(meta["factor_depth"], dtype=np.float64).ravel()
@@ -380,10 +396,14 @@ class YCBVideoDataset(torch.utils.data.Dataset):
                 try:
                     if len(parts) != 5:
                         raise ValueError
-                    boxes[parts[0]] = np.array([float(p) for p in parts[1:]], dtype=np.float64)
+                    box = np.array([float(p) for p in parts[1:]], dtype=np.float64)
                 except ValueError:
                     raise ValueError(f"{path}: line {lineno} must be '<class> x1 y1 x2 y2', instead got "
                                      f"{line.strip()!r}") from None
+                if not (np.isfinite(box).all() and box[2] > box[0] and box[3] > box[1]):
+                    raise ValueError(f"{path}: line {lineno} must be a finite box with x2 > x1 and y2 > y1, "
+                                     f"instead got {line.strip()!r}")
+                boxes[parts[0]] = box
         return boxes
 
     def _load(self, video: int, frame: int, prefix: str) -> tuple[Tensor, dict[str, Any]]:
@@ -399,18 +419,21 @@ class YCBVideoDataset(torch.utils.data.Dataset):
                                  f"but {color_path} is {W}x{H} (width x height)")
         keep, boxes = [], []
         if self.box == "label":
+            key = (video, frame)
             for i, c in enumerate(cls):
                 b = mask_to_box(label == c)
                 if b is None:
-                    self.report.add_filtered("no visible pixels")
+                    if key not in self._counted:  # once per frame, not once per epoch
+                        self.report.add_filtered("no visible pixels")
                     continue
                 keep.append(i)
                 boxes.append(b)
+            self._counted.add(key)
         else:
             box_path = prefix + _FRAME_FILES["box"]
             file_boxes = self._read_boxes(box_path)
             for i, c in enumerate(cls):
-                name = self.classes[c - 1]
+                name = self.classes[self._label_of[int(c)] - 1]
                 if name not in file_boxes:
                     raise ValueError(f"{box_path}: no box for class {name!r} (listed in the meta file)")
                 keep.append(i)
@@ -419,7 +442,7 @@ class YCBVideoDataset(torch.utils.data.Dataset):
         cls_k = cls[keep_a]
         target: dict[str, Any] = {
             "boxes": torch.tensor(np.array(boxes).reshape(-1, 4), dtype=torch.float32),
-            "labels": torch.tensor(cls_k, dtype=torch.int64),
+            "labels": torch.tensor([self._label_of[int(c)] for c in cls_k], dtype=torch.int64),
             "rotations": torch.tensor(R[keep_a], dtype=torch.float32).reshape(-1, 3, 3),
             "translations": torch.tensor(t[keep_a], dtype=torch.float32).reshape(-1, 3),
             "intrinsics": torch.tensor(K, dtype=torch.float32),
@@ -439,6 +462,9 @@ class YCBVideoDataset(torch.utils.data.Dataset):
                 (label[None] == cls_k[:, None, None]).astype(np.uint8)
             ).reshape(len(cls_k), H, W)
         image = bgr_to_tensor(bgr)
+        return image, target
+
+    def _transformed(self, image: Tensor, target: dict[str, Any]) -> tuple[Tensor, dict[str, Any]]:
         if self.transforms is not None:
             image, target = self.transforms(image, target)
         return image, target
