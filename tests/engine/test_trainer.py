@@ -132,6 +132,20 @@ def test_a_resumed_runs_checkpoints_keep_the_last_evaluation_until_the_next(tmp_
     assert {s: resumed[s] for s in (6, 7, 8)} == {s: full[s] for s in (6, 7, 8)}
 
 
+def test_an_evaluation_that_fails_loses_no_checkpoint(tmp_path):
+    # The final step evaluates and saves: the weights are saved before the evaluation runs.
+    model, opt, sched, sampler, loader = _setup(total=4)
+    saved = []
+
+    def evaluation_fails(step):
+        raise RuntimeError("CUDA out of memory in the evaluation")
+
+    with pytest.raises(RuntimeError, match="out of memory in the evaluation"):
+        fit(model, opt, sched, loader, sampler, total_steps=4, eval_every=0, on_evaluate=evaluation_fails,
+            checkpoint_every=0, on_checkpoint=lambda step, result: saved.append(step), progress=False)
+    assert saved == [4]
+
+
 def test_nonfinite_loss_stops_naming_the_term(tmp_path):
     model, opt, sched, sampler, loader = _setup(nan_at=2)
     with pytest.raises(NonFiniteLossError) as e:
@@ -172,7 +186,7 @@ def test_unclipped_nonfinite_gradient_is_never_checkpointed_or_evaluated(tmp_pat
             on_evaluate=lambda step: evaluated.append(step) or {},
             on_checkpoint=lambda step, result: saved.append(step), progress=False)
     assert e.value.terms == ["parameters"] and e.value.step == 3
-    assert saved == [1, 2] and evaluated == [1, 2]
+    assert saved == [1, 1, 2, 2] and evaluated == [1, 2]  # before and after each evaluation
     assert "neither an evaluation nor the checkpoint of this step was made" in str(e.value)
 
 

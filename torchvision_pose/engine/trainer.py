@@ -347,7 +347,8 @@ def fit(
     ``on_evaluate(step)`` runs every ``eval_every`` steps and at the end (all ranks; returns
     scalar metrics); ``on_checkpoint(step, result)`` (``result`` the :class:`FitResult` so far: last
     losses, last metrics, step times) runs every ``checkpoint_every`` steps and at
-    the end (all ranks; it writes on rank 0). ``metrics``: a resumed run's last evaluation, the
+    the end (all ranks; it writes on rank 0); at a step that also evaluates, once before the
+    evaluation (so that a failing one loses no weights) and once after it (with its metrics). ``metrics``: a resumed run's last evaluation, the
     result's metrics until the next one (as an uninterrupted run's checkpoints hold it).
 
     Raises:
@@ -410,6 +411,10 @@ def fit(
                 save = on_checkpoint is not None and (final or bool(checkpoint_every and step % checkpoint_every == 0))
                 if evaluate or save:
                     _check_finite_parameters(model, step, lr)
+                if evaluate and save:
+                    # First the weights: an evaluation that fails (out of memory, a full disk) must
+                    # not lose the step's checkpoint. Saved again below, with the new metrics.
+                    on_checkpoint(step, result)  # type: ignore[misc]
                 if evaluate:
                     result.metrics = on_evaluate(step)  # type: ignore[misc]
                     model.train()
