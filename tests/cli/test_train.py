@@ -286,7 +286,7 @@ def test_torchrun_two_gloo_processes_match_one_process(tmp_path, tmp_path_factor
     assert "2 process(es) on cpu (gloo)" in proc.stderr
     assert proc.stdout.count("trained 3 of 3 iterations") == 1  # rank 0 reports
     assert sorted(p.name for p in out.iterdir() if p.suffix == ".pt") == ["checkpoint.pt"]
-    assert proc.stderr.count("checkpoint saved") == 2  # steps 2 and 3, by rank 0 only
+    assert proc.stderr.count("checkpoint saved") == 3  # step 2, step 3 before and after its evaluation; rank 0 only
     ckpt = load_checkpoint(out / "checkpoint.pt")
     assert ckpt["step"] == 3 and len(ckpt["rng"]) == 2
     assert json.loads((out / "eval" / "metrics.json").read_text())["num_images"] == 4  # sharded, gathered
