@@ -109,6 +109,19 @@ def test_resume_of_another_runs_checkpoint_into_a_run_folder_is_refused(tmp_path
     assert (other / "checkpoint.pt").read_bytes() == before
 
 
+def test_resume_of_a_checkpoint_without_training_state_says_to_use_init(tmp_path, tmp_path_factory, capsys):
+    # An inference checkpoint (weights, objects, config; no optimizer): a KeyError traceback before.
+    ckpt = load_checkpoint(tiny.tiny_run(tmp_path_factory) / "checkpoint.pt")
+    for key in ("optimizer", "scheduler"):
+        ckpt.pop(key)
+    path = tmp_path / "weights_only" / "model.pt"
+    path.parent.mkdir()
+    ckpt_mod.save_checkpoint(ckpt, path)
+    assert main(["train", "--output", str(tmp_path / "new"), "--resume", str(path)]) == 1
+    err = capsys.readouterr().err
+    assert f"{path}: holds no optimizer, scheduler to resume training from" in err and "with --init instead" in err
+
+
 def test_resume_of_a_pretrained_backbones_run_needs_no_network(tmp_path, tmp_path_factory, monkeypatch):
     # The run started from ImageNet weights (their download stood in for here); resuming it on
     # an offline machine rebuilds that architecture and loads the checkpoint, downloading nothing.

@@ -221,6 +221,13 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
             f"give another --output (or --resume alone to continue the run in {output})"
         )
     resume = ckpt_io.load_checkpoint(resume_path) if resume_path is not None else None
+    if resume is not None:
+        missing = [k for k in ("config", "optimizer", "scheduler", "step") if resume.get(k) is None]
+        if missing:
+            raise ckpt_io.CheckpointError(
+                f"{resume_path}: holds no {', '.join(missing)} to resume training from (a checkpoint written "
+                "for inference, e.g. by make_checkpoint without an optimizer); start a new run from its weights "
+                "with --init instead")
     if resume is not None and resume.get("config"):
         _check_resumed_config(resume["config"], cfg, resume_path)  # type: ignore[arg-type]
     init = None
