@@ -80,6 +80,25 @@ def test_video_file(tmp_path, tmp_path_factory):
     assert sorted(p.stem for p in (out / "predictions").iterdir()) == ["frame_000000", "frame_000002"]
 
 
+@pytest.mark.parametrize("flag, value, message", [
+    ("--stride", "0", "argument --stride: must be a positive integer, instead got 0"),
+    ("--max-images", "-1", "argument --max-images: must be a positive integer, instead got -1"),
+    ("--score-threshold", "1.5", "argument --score-threshold: must be a number in [0, 1], instead got 1.5"),
+    ("--score-threshold", "nan", "argument --score-threshold: must be a number in [0, 1], instead got nan"),
+])
+def test_bad_numbers_are_refused_naming_the_flag(tmp_path, capsys, flag, value, message):
+    with pytest.raises(SystemExit) as e:
+        main(["predict", "--checkpoint", "c.pt", "--images", "x", "--output", str(tmp_path), flag, value])
+    assert e.value.code == 2 and message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", ["eval", "export"])
+def test_eval_and_export_refuse_a_score_threshold_outside_0_1(tmp_path, capsys, command):
+    with pytest.raises(SystemExit):
+        main([command, "--checkpoint", "c.pt", "--output", str(tmp_path / "o"), "--score-threshold", "-0.1"])
+    assert "argument --score-threshold: must be a number in [0, 1], instead got -0.1" in capsys.readouterr().err
+
+
 def test_images_without_intrinsics(tmp_path, tmp_path_factory, capsys):
     run, scene = tiny.tiny_run(tmp_path_factory), _scene(tmp_path_factory)
     assert main(["predict", "--checkpoint", str(run), "--images", str(scene / "rgb"), "--output", str(tmp_path)]) == 1

@@ -25,3 +25,14 @@ def _int_at_least(lowest: int, kind: str) -> Callable[[str], int]:
 positive_int = _int_at_least(1, "positive")
 #: An ``argparse`` type: an integer >= 0 (the error names what was given).
 non_negative_int = _int_at_least(0, "non-negative")
+
+
+def unit_interval(text: str) -> float:
+    """An ``argparse`` type: a number in ``[0, 1]`` (a score threshold); the error names what was given."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number in [0, 1], instead got {text!r}") from None
+    if not 0.0 <= value <= 1.0:  # NaN too
+        raise argparse.ArgumentTypeError(f"must be a number in [0, 1], instead got {value}")
+    return value

@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from torchvision_pose.cli._args import non_negative_int, positive_int
+from torchvision_pose.cli._args import non_negative_int, positive_int, unit_interval
 
 EXAMPLES = """\
 examples:
@@ -39,9 +39,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--max-images", type=positive_int, metavar="N", help="evaluate the first N images only")
     p.add_argument("--matching", choices=("score", "bop"), default="score",
                    help="detection-to-ground-truth matching (default: score)")
-    p.add_argument("--score-threshold", type=float, default=None, metavar="S",
-                   help="lower the checkpoint's detection score threshold (box_score_thresh) to S "
-                        "(default: keep it)")
+    p.add_argument("--score-threshold", type=unit_interval, default=None, metavar="S",
+                   help="lower the checkpoint's detection score threshold (box_score_thresh) to S; an S above "
+                        "it changes nothing (default: keep it)")
     p.add_argument("--batch-size", type=positive_int, default=1, metavar="N", help="images per forward pass (default: 1)")
     p.add_argument("--workers", type=non_negative_int, default=0, metavar="N", help="data-loading workers (default: 0)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)")

@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from torchvision_pose.cli._args import positive_int
+from torchvision_pose.cli._args import positive_int, unit_interval
 
 EXAMPLES = """\
 examples:
@@ -46,7 +46,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--intrinsics", metavar="K", help="intrinsics of --image: 'fx,fy,cx,cy', 9 numbers or a JSON file")
     p.add_argument("--image-size", type=positive_int, nargs=2, metavar=("W", "H"),
                    help="use a random example image of this size instead of a dataset image")
-    p.add_argument("--score-threshold", type=float, metavar="S",
+    p.add_argument("--score-threshold", type=unit_interval, metavar="S",
                    help="box score threshold compiled into the export (default: the model's)")
     p.set_defaults(func=run)
     return p

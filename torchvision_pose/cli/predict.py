@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from torchvision_pose.cli._args import positive_int
+from torchvision_pose.cli._args import positive_int, unit_interval
 
 EXAMPLES = """\
 examples:
@@ -42,14 +42,15 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="camera intrinsics: 'fx,fy,cx,cy', 9 numbers (row-major 3x3), a JSON file with a 3x3 "
                    "matrix, or a BOP scene_camera.json (required: poses need the camera)")
     p.add_argument("--output", required=True, metavar="DIR", help="output folder")
-    p.add_argument("--score-threshold", type=float, default=0.5, metavar="S",
+    p.add_argument("--score-threshold", type=unit_interval, default=0.5, metavar="S",
                    help="keep detections scoring at least S (default: 0.5)")
     p.add_argument("--bop-csv", action="store_true", help="also write OUTPUT/results.csv in the BOP format")
     p.add_argument("--scene-id", type=int, default=0, metavar="ID",
                    help="BOP scene id for images outside a BOP scene folder (default: 0)")
     p.add_argument("--no-overlays", dest="overlays", action="store_false", help="do not write overlay images")
-    p.add_argument("--stride", type=int, default=1, metavar="N", help="use every N-th image or frame (default: 1)")
-    p.add_argument("--max-images", type=int, metavar="N", help="stop after N images or frames")
+    p.add_argument("--stride", type=positive_int, default=1, metavar="N",
+                   help="use every N-th image or frame (default: 1)")
+    p.add_argument("--max-images", type=positive_int, metavar="N", help="stop after N images or frames")
     p.add_argument("--batch-size", type=positive_int, default=1, metavar="N", help="images per forward pass (default: 1)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)")
     p.set_defaults(func=run)
