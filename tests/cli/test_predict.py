@@ -51,7 +51,7 @@ def test_folder_with_one_camera(tmp_path, tmp_path_factory, capsys):
     assert len(list((out / "overlays").glob("*.png"))) == 4
 
 
-def test_glob_with_scene_camera_and_bop_csv(tmp_path, tmp_path_factory):
+def test_glob_with_scene_camera_and_bop_csv(tmp_path, tmp_path_factory, capsys):
     run, scene = tiny.tiny_run(tmp_path_factory), _scene(tmp_path_factory)
     out = tmp_path / "pred"
     with tiny.one_thread():
@@ -64,6 +64,31 @@ def test_glob_with_scene_camera_and_bop_csv(tmp_path, tmp_path_factory):
     n = sum(len(json.loads(p.read_text())["detections"]) for p in (out / "predictions").iterdir())
     assert len(rows) == n > 0
     assert not (out / "overlays").exists()
+    # Again into the same folder: its old files would mix with the new ones, unless replaced.
+    args = ["predict", "--checkpoint", str(run), "--images", str(scene / "rgb" / "000001.png"), "--intrinsics",
+            str(scene / "scene_camera.json"), "--no-overlays", "--bop-csv", "--output", str(out)]
+    assert main(args) == 1
+    assert f"{out} holds the outputs of an earlier prediction (3 files" in capsys.readouterr().err
+    with tiny.one_thread():
+        assert main([*args, "--overwrite"]) == 0
+    assert [p.name for p in (out / "predictions").iterdir()] == ["000000_000001.json"]
+    assert {r["im_id"] for r in read_bop_results(out / "results.csv")} <= {1}
+
+
+def test_two_images_of_one_name_or_bop_id_are_refused(tmp_path, tmp_path_factory, capsys):
+    run, scene = tiny.tiny_run(tmp_path_factory), _scene(tmp_path_factory)
+    for folder in ("a", "b"):
+        (tmp_path / folder).mkdir()
+        shutil.copy(scene / "rgb" / "000001.png", tmp_path / folder / "000001.png")
+    args = ["predict", "--checkpoint", str(run), "--images", str(tmp_path / "*" / "000001.png"),
+            "--intrinsics", _K_arg(scene), "--no-overlays"]
+    with tiny.one_thread():
+        # the JSON files are told apart by a suffix; the BOP CSV has no room for one
+        assert main([*args, "--output", str(tmp_path / "o")]) == 0
+        assert sorted(p.name for p in (tmp_path / "o" / "predictions").iterdir()) == ["000001.json", "000001_1.json"]
+        assert main([*args, "--bop-csv", "--output", str(tmp_path / "csv")]) == 1
+    err = capsys.readouterr().err
+    assert "b/000001.png and" in err and "a/000001.png would both be scene 0 image 1 of the BOP results" in err
 
 
 def test_video_file(tmp_path, tmp_path_factory):

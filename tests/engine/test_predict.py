@@ -35,6 +35,19 @@ class TestParseIntrinsics:
         with pytest.raises(ValueError, match="has no numeric name"):
             intr.for_image(InputImage("photo", img))
 
+    def test_a_scenes_camera_file_refuses_another_scenes_images(self, tmp_path):
+        # Image ids repeat across BOP scenes: scene 6's image 3 must not get scene 5's K.
+        path = tmp_path / "000005" / "scene_camera.json"
+        path.parent.mkdir()
+        path.write_text(json.dumps({"3": {"cam_K": sum(K, [])}}))
+        intr = parse_intrinsics(str(path))
+        img = torch.zeros(3, 2, 2, dtype=torch.uint8)
+        assert intr.scene_id == 5
+        assert intr.for_image(InputImage("000005_000003", img, im_id=3, scene_id=5)).tolist() == K
+        assert intr.for_image(InputImage("000003", img, im_id=3)).tolist() == K  # outside a scene folder
+        with pytest.raises(ValueError, match=r"is scene 5's camera file, but the image 000006_000003 is in scene 6"):
+            intr.for_image(InputImage("000006_000003", img, im_id=3, scene_id=6))
+
     @pytest.mark.parametrize("spec, message", [
         ("1,2,3", "must be a 3x3 matrix"),
         ("a,b,c,d", "must be 9 numbers"),

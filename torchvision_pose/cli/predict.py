@@ -48,6 +48,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--scene-id", type=int, default=0, metavar="ID",
                    help="BOP scene id for images outside a BOP scene folder (default: 0)")
     p.add_argument("--no-overlays", dest="overlays", action="store_false", help="do not write overlay images")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the outputs of an earlier prediction in OUTPUT (refused without it)")
     p.add_argument("--stride", type=positive_int, default=1, metavar="N",
                    help="use every N-th image or frame (default: 1)")
     p.add_argument("--max-images", type=positive_int, metavar="N", help="stop after N images or frames")
@@ -75,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
         summary = predict_to_folder(
             model, objects, iter_images(args.images, stride=args.stride, max_images=args.max_images), intrinsics,
             args.output, device=device, batch_size=args.batch_size, score_threshold=args.score_threshold,
-            overlays=args.overlays, bop_csv=args.bop_csv, scene_id=args.scene_id,
+            overlays=args.overlays, bop_csv=args.bop_csv, scene_id=args.scene_id, overwrite=args.overwrite,
         )
     except USER_ERRORS as e:
         print(f"tvpose predict: error: {e}", file=sys.stderr)

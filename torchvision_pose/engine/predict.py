@@ -97,12 +97,14 @@ class Intrinsics:
     """
 
     def __init__(self, K: torch.Tensor | None = None, per_image: Mapping[int, torch.Tensor] | None = None,
-                 source: str = "") -> None:
+                 source: str = "", scene_id: int | None = None) -> None:
         if (K is None) == (per_image is None):
             raise ValueError("give exactly one of K and per_image")
         self.K = K
         self.per_image = dict(per_image) if per_image is not None else None
         self.source = source
+        #: the BOP scene a per-image file belongs to (its folder's name), or ``None``
+        self.scene_id = scene_id
 
     def for_image(self, item: InputImage) -> torch.Tensor:
         """The ``(3, 3)`` intrinsics of ``item``; raises ``ValueError`` when a per-image file has
@@ -113,6 +115,11 @@ class Intrinsics:
         if item.im_id is None:
             raise ValueError(f"{self.source} gives intrinsics per image id, but the image {item.source or item.name} "
                              f"has no numeric name (BOP images are named like 000042.png)")
+        if self.scene_id is not None and item.scene_id is not None and item.scene_id != self.scene_id:
+            # image ids repeat across scenes: another scene's image 3 would get this scene's K
+            raise ValueError(f"{self.source} is scene {self.scene_id}'s camera file, but the image "
+                             f"{item.source or item.name} is in scene {item.scene_id}: predict one scene at a time, "
+                             f"with its own scene_camera.json")
         if item.im_id not in self.per_image:
             ids = sorted(self.per_image)
             raise ValueError(f"{self.source} has no intrinsics for image {item.im_id} ({item.source or item.name}); "
@@ -161,7 +168,8 @@ def _intrinsics_from_json(data: Any, path: str) -> Intrinsics:
                     raise ValueError(f"{path}: entry {k!r} has no 'cam_K' (a BOP scene_camera.json holds one "
                                      f"per image)")
                 per[int(k)] = _as_K(v["cam_K"], f"{path} [{k!r}]['cam_K']")
-            return Intrinsics(per_image=per, source=path)
+            folder = Path(path).resolve().parent.name
+            return Intrinsics(per_image=per, source=path, scene_id=int(folder) if folder.isdigit() else None)
         raise ValueError(f"{path}: found no intrinsics: expected a 3x3 list, a 'K' or 'cam_K' entry, fx/fy/cx/cy, or "
                          f"a BOP scene_camera.json; instead got keys {sorted(map(str, data))[:8]}")
     return Intrinsics(K=_as_K(data, path), source=path)
@@ -330,6 +338,7 @@ def predict_to_folder(
     bop_csv: bool = False,
     scene_id: int = 0,
     amp_dtype: torch.dtype | None = None,
+    overwrite: bool = False,
 ) -> PredictSummary:
     """Predict on every image and write the JSON files, overlays and BOP CSV (module docstring).
 
@@ -345,10 +354,20 @@ def predict_to_folder(
         bop_csv: write ``results.csv`` (BOP format; ``scene_id`` for images outside a BOP
             ``<scene>/rgb/`` folder, ``im_id`` from numeric file names, else the image's index).
         amp_dtype: autocast dtype of the forward pass.
+        overwrite: replace the outputs of an earlier run in ``out_dir`` (its ``predictions/*.json``,
+            ``overlays/*.png`` and ``results.csv``); without it such a folder is refused, since its
+            old files would mix with the new ones.
     """
     import cv2
 
     out = Path(out_dir)
+    earlier = [*(out / "predictions").glob("*.json"), *(out / "overlays").glob("*.png"),
+               *([out / "results.csv"] if (out / "results.csv").is_file() else [])]
+    if earlier and not overwrite:
+        raise ValueError(f"{out} holds the outputs of an earlier prediction ({len(earlier)} files, e.g. {earlier[0]}), "
+                         "which would mix with this one's: give another --output, or --overwrite to replace them")
+    for path in earlier:
+        path.unlink()
     (out / "predictions").mkdir(parents=True, exist_ok=True)
     if overlays:
         (out / "overlays").mkdir(parents=True, exist_ok=True)
@@ -397,7 +416,23 @@ def predict_to_folder(
         batch.clear()
 
     warned: set[tuple[int, int, float, float]] = set()
+    seen_names: dict[str, str] = {}
+    seen_ids: dict[tuple[int, int], str] = {}
     for item in images:
+        # Two images may not write one JSON file, nor one (scene_id, im_id) of the BOP CSV.
+        where = item.source or item.name
+        if item.name in seen_names:
+            raise ValueError(f"{where} and {seen_names[item.name]} would both write predictions/{item.name}.json: "
+                             "predict the folders one at a time, into different --output folders")
+        seen_names[item.name] = where
+        if bop_csv:
+            key = (item.scene_id if item.scene_id is not None else scene_id,
+                   item.im_id if item.im_id is not None else summary.num_images + len(batch))
+            if key in seen_ids:
+                raise ValueError(f"{where} and {seen_ids[key]} would both be scene {key[0]} image {key[1]} of the "
+                                 "BOP results: give the images numeric names that differ, or predict them with "
+                                 "different --scene-id values")
+            seen_ids[key] = where
         K = intrinsics.for_image(item)
         _warn_on_principal_point_outside(K, item, warned)
         batch.append((item, K))
