@@ -70,6 +70,33 @@ def test_torchscript_gives_the_eager_detections_and_poses(tmp_path, tmp_path_fac
             assert torch.equal(expected[1], actual[1])  # labels
 
 
+@pytest.mark.filterwarnings("ignore:`torch.jit.load` is deprecated:FutureWarning")
+def test_a_traced_export_refuses_images_of_another_size(tmp_path, tmp_path_factory):
+    # The tracer may record the resize's size-dependent values as constants: another size would
+    # give wrong boxes and poses silently, so the program refuses it.
+    from torchvision_pose.engine.export import export_model
+
+    run, eager, samples = _eager_and_inputs(tmp_path_factory)
+    model, objects, _ = load_trained_model(run)
+    image, target = samples[0]
+    with tiny.one_thread():
+        export_model(model, objects, tmp_path / "m.pt", (image, target["intrinsics"]), method="trace")
+        exported = torch.jit.load(str(tmp_path / "m.pt"))
+        with pytest.raises(torch.jit.Error, match=r"this traced export takes images of 96x72 pixels .*instead got 80x72"):
+            exported(image[:, :, :80].contiguous(), target["intrinsics"])
+        other = samples[1][0]  # the same size, other content: computed by the graph
+        assert max(compare_outputs(eager(other, target["intrinsics"]), exported(other, target["intrinsics"]))
+                   .values()) < 1e-4
+
+
+def test_a_run_on_real_data_not_on_disk_needs_an_example(tmp_path_factory):
+    from torchvision_pose.engine.export import example_input
+
+    _, objects, _ = load_trained_model(tiny.tiny_run(tmp_path_factory))
+    with pytest.raises(ValueError, match=r"the run's bop data \(/nowhere\) is not on disk here; give --image"):
+        example_input({"config": {"dataset": "bop", "data": "/nowhere", "synthetic_size": [320, 240]}}, objects)
+
+
 def test_onnx_gives_the_eager_detections_and_poses(tmp_path, tmp_path_factory):
     pytest.importorskip("onnx")
     ort = pytest.importorskip("onnxruntime")

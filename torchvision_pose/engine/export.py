@@ -14,8 +14,10 @@ always take the second way, since their pose decoding and loss stay Python calls
 model (Kornia code TorchScript cannot compile), which cannot be saved. ONNX comes from PyTorch's
 TorchScript-based exporter (tracing, opset 17). A traced export may be specific to the example's
 image size (the tracer can record size-dependent values of the resize as constants) but not to its
-content: the number of detections, boxes and poses are computed by the exported graph. Every
-export is run on the example and compared with eager mode before it is reported as done.
+content: the number of detections, boxes and poses are computed by the exported graph. A traced
+TorchScript export refuses images of another size (a scripted check around the trace; an ONNX
+graph has fixed input sizes). Every export is run on the example and on the example mirrored, and
+compared with eager mode on both, before it is reported as done.
 """
 
 from __future__ import annotations
@@ -59,6 +61,34 @@ class PoseExportModule(nn.Module):
             out = out[1]
         d = out[0]
         return d["boxes"], d["labels"], d["scores"], d["rotations"], d["quaternions"], d["translations"]
+
+
+class _FixedSize(nn.Module):
+    """A traced program with the check it cannot hold: images of the size it was traced for (the
+    tracer may have recorded size-dependent values of the resize as constants, which would give
+    wrong boxes and poses for another size, silently)."""
+
+    def __init__(self, traced: nn.Module, height: int, width: int) -> None:
+        super().__init__()
+        self.traced = traced
+        self.height = height
+        self.width = width
+
+    def forward(self, image: Tensor, K: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+        if image.shape[-2] != self.height or image.shape[-1] != self.width:
+            raise RuntimeError(
+                "this traced export takes images of " + str(self.width) + "x" + str(self.height) + " pixels (the "
+                "example it was traced on), instead got " + str(image.shape[-1]) + "x" + str(image.shape[-2])
+                + ": export again with an example of that size (tvpose export --image-size W H)"
+            )
+        return self.traced(image, K)
+
+
+def _second_input(example: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+    """Another input of the example's size, other content (the image mirrored, the same camera):
+    the check on it catches what a trace may have fixed to the example (a number of detections)."""
+    image, K = example
+    return torch.flip(image, dims=[-1]).contiguous(), K
 
 
 @dataclass
@@ -107,7 +137,7 @@ def compare_outputs(expected: tuple[Tensor, ...], actual: tuple[Tensor, ...]) ->
         elif a.numel() == 0:
             diffs[name] = 0.0
         else:
-            diffs[name] = float((a.double() - b.double()).abs().max())
+            diffs[name] = float((a.detach().double() - b.detach().double()).abs().max())
     return diffs
 
 
@@ -160,15 +190,18 @@ def export_model(
     path.parent.mkdir(parents=True, exist_ok=True)
     wrapper = PoseExportModule(copy.deepcopy(model).cpu().eval()).eval()
     image, K = image.cpu().float(), K.cpu().float()
+    second = _second_input((image, K))
     with torch.no_grad():
         expected = wrapper(image, K)
+        expected_second = wrapper(*second)
     notes: list[str] = []
     tmp = path.with_name(f".{path.name}.tmp")
     if format == "torchscript":
         methods = ["script", "trace"] if method == "auto" else [method]
         for i, m in enumerate(methods):
             try:
-                result = _torchscript_attempt(wrapper, (image, K), expected, objects, m, tmp, atol)
+                result = _torchscript_attempt(wrapper, (image, K), (expected, expected_second), objects, m, tmp,
+                                              atol)
                 break
             except ExportError as e:
                 tmp.unlink(missing_ok=True)
@@ -194,6 +227,7 @@ def export_model(
             raise ExportError(f"ONNX export failed: {type(e).__name__}: {_first_line(e)}") from e
         try:
             actual = _run_onnx(tmp, image, K, notes)
+            actual_second = None if actual is None else _run_onnx(tmp, *second, notes)
         except Exception as e:  # onnxruntime refuses the graph, or fails running it
             tmp.unlink(missing_ok=True)
             raise ExportError(f"the ONNX export does not run in onnxruntime: {type(e).__name__}: "
@@ -202,6 +236,7 @@ def export_model(
                               num_detections=int(expected[0].shape[0]))
         if actual is not None:
             _check(result, expected, actual, atol, tmp)
+            _check(result, expected_second, actual_second, atol, tmp, what="a second input (the example mirrored)")
         meta = _metadata(objects, (image, K), "trace", format)
         path.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")
     if result.num_detections == 0:
@@ -216,30 +251,37 @@ def _first_line(e: BaseException) -> str:
 
 
 def _check(result: ExportResult, expected: tuple[Tensor, ...], actual: tuple[Tensor, ...], atol: float,
-           tmp: Path) -> None:
-    result.max_abs_diff = compare_outputs(expected, actual)
+           tmp: Path, what: str = "the example") -> None:
+    diffs = compare_outputs(expected, actual)
+    result.max_abs_diff = {k: max(v, result.max_abs_diff.get(k, 0.0)) for k, v in diffs.items()}
     result.verified = True
-    bad = {k: v for k, v in result.max_abs_diff.items() if not v <= atol}
+    bad = {k: v for k, v in diffs.items() if not v <= atol}
     if bad:
         tmp.unlink(missing_ok=True)
-        raise ExportError(f"the {result.format} export ({result.method}) does not reproduce eager mode on the "
-                          f"example: largest differences {bad} (tolerance {atol})")
+        raise ExportError(f"the {result.format} export ({result.method}) does not reproduce eager mode on "
+                          f"{what}: largest differences {bad} (tolerance {atol})")
 
 
-def _torchscript_attempt(wrapper: PoseExportModule, example: tuple[Tensor, Tensor], expected: tuple[Tensor, ...],
-                         objects: ObjectSet, method: str, tmp: Path, atol: float) -> ExportResult:
+def _torchscript_attempt(wrapper: PoseExportModule, example: tuple[Tensor, Tensor],
+                         expected: tuple[tuple[Tensor, ...], tuple[Tensor, ...]], objects: ObjectSet, method: str,
+                         tmp: Path, atol: float) -> ExportResult:
     image, K = example
     name = ("torch.jit.script cannot export the model (compiling)" if method == "script"
             else "torch.jit.trace cannot export the model (tracing)")
     try:
         with _quiet(), torch.no_grad():
-            exported = torch.jit.script(wrapper) if method == "script" else torch.jit.trace(
-                wrapper, example, check_trace=False)
+            if method == "script":
+                exported = torch.jit.script(wrapper)
+            else:
+                traced = torch.jit.trace(wrapper, example, check_trace=False)
+                exported = torch.jit.script(_FixedSize(traced, int(image.shape[-2]), int(image.shape[-1])))
             actual = exported(image, K)
+            actual_second = exported(*_second_input(example))
     except Exception as e:
         raise ExportError(f"{name}: {_first_line(e)}") from e
-    result = ExportResult(path=tmp, format="torchscript", method=method, num_detections=int(expected[0].shape[0]))
-    _check(result, expected, actual, atol, tmp)
+    result = ExportResult(path=tmp, format="torchscript", method=method, num_detections=int(expected[0][0].shape[0]))
+    _check(result, expected[0], actual, atol, tmp)
+    _check(result, expected[1], actual_second, atol, tmp, what="a second input (the example mirrored)")
     try:
         with _quiet():
             torch.jit.save(exported, str(tmp), _extra_files={"tvpose.json": json.dumps(
@@ -265,7 +307,8 @@ def example_input(checkpoint: dict[str, Any], objects: ObjectSet, *, image: str 
     """An example ``(image, K)`` for tracing and checking an export: the given image file (with
     ``intrinsics``), else random noise of ``image_size`` if given, else the first image of the
     checkpoint's validation split (or, if that cannot be opened, of its training split) when the
-    dataset is on disk, else random noise of the run's synthetic image size."""
+    dataset is on disk, else, for a run on synthetic data, random noise of its image size (a run
+    on BOP or YCB-Video data not on disk needs ``image`` or ``image_size``)."""
     from torchvision_pose.engine.data import synthetic_intrinsics
 
     if image is not None:
@@ -291,6 +334,10 @@ def example_input(checkpoint: dict[str, Any], objects: ObjectSet, *, image: str 
                 if len(dataset):
                     img, target = dataset[0]
                     return img, target["intrinsics"]
+        if cfg.get("dataset", "synthetic") != "synthetic":
+            # noise of the synthetic size would trace a model of another dataset on the wrong size
+            raise ValueError(f"no example image: the run's {cfg['dataset']} data ({root}) is not on disk here; give "
+                             "--image with --intrinsics (an image of the size the export will see), or --image-size W H")
         image_size = tuple(cfg.get("synthetic_size") or (0, 0))  # type: ignore[assignment]
         if not all(image_size):
             raise ValueError("no example image: give --image with --intrinsics, or --image-size W H")
