@@ -2,6 +2,7 @@ import errno
 import os
 import pickle
 import random
+import warnings
 
 import numpy as np
 import pytest
@@ -136,6 +137,17 @@ def test_check_compatible_says_what_differs():
         check_compatible(ckpt, objects=_objects(("a", "c")))
     with pytest.raises(IncompatibleCheckpointError, match=r"model points differ for \['a', 'b'\]"):
         check_compatible(ckpt, objects=_objects(scale=0.2))
+
+
+def test_other_input_normalization_is_allowed_but_said():
+    ckpt = _ckpt(rotation="quat")
+    kwargs = {"non_local": True, "rotation": "quat"}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # unset and torchvision's defaults given explicitly are the same
+        check_compatible(ckpt, builder_kwargs={**kwargs, "image_mean": [0.485, 0.456, 0.406]})
+    with pytest.warns(UserWarning, match=r"was trained with image_std=\[0.229, 0.224, 0.225\], this model normalizes "
+                                         r"its images with \[1.0, 1.0, 1.0\]: its weights see shifted inputs"):
+        check_compatible(ckpt, builder_kwargs={**kwargs, "image_std": [1.0, 1.0, 1.0]})
 
 
 @pytest.mark.parametrize(

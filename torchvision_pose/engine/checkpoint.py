@@ -392,6 +392,23 @@ def check_compatible(
         diffs.extend(objects_differences(objects, stored))
     if diffs:
         raise IncompatibleCheckpointError(f"{source} does not match: it has " + "; ".join(diffs))
+    if builder_kwargs is not None:
+        _warn_on_other_normalization(checkpoint["builder_kwargs"], builder_kwargs, source)
+
+
+# torchvision's GeneralizedRCNNTransform defaults, what an unset image_mean / image_std means.
+_NORMALIZATION_DEFAULTS = {"image_mean": [0.485, 0.456, 0.406], "image_std": [0.229, 0.224, 0.225]}
+
+
+def _warn_on_other_normalization(have: Mapping[str, Any], want: Mapping[str, Any], source: str) -> None:
+    """The weights fit the inputs they were trained on: other image_mean / image_std are allowed
+    (a deliberate change, fine-tuned away), but said, since the weights then see shifted inputs."""
+    for key, default in _NORMALIZATION_DEFAULTS.items():
+        a = [float(x) for x in (have.get(key) or default)]
+        b = [float(x) for x in (want.get(key) or default)]
+        if len(a) != len(b) or any(abs(x - y) > 1e-6 for x, y in zip(a, b)):
+            warnings.warn(f"{source} was trained with {key}={a}, this model normalizes its images with {b}: its "
+                          "weights see shifted inputs until fine-tuned", UserWarning, stacklevel=3)
 
 
 # ------------------------------------------------------------------------------ RNG states
