@@ -69,7 +69,7 @@ CASES = {
     "resize_up_anisotropic": (T.Resize((96, 160)), (2.5, 0.75, 2.0, 0.5), (96, 160)),
     "resize_scale": (T.Resize(scale=0.75), (0.75, -0.125, 0.75, -0.125), (36, 48)),
     "resize_scale_no_antialias": (T.Resize(scale=0.75, antialias=False), (0.75, -0.125, 0.75, -0.125), (36, 48)),
-    "resize_short_side": (T.Resize(32), (43 / 64, 43 / 128 - 0.5, 32 / 48, 16 / 48 - 0.5), (32, 43)),
+    "resize_short_side": (T.Resize(32), (42 / 64, 42 / 128 - 0.5, 32 / 48, 16 / 48 - 0.5), (32, 42)),
     "crop": (T.Crop(5, 7, 40, 30), (1.0, -5.0, 1.0, -7.0), (30, 40)),
     "crop_past_border": (T.Crop(-4, -3, 70, 52), (1.0, 4.0, 1.0, 3.0), (52, 70)),
     "pad": (T.Pad((3, 2, 1, 5)), (1.0, 3.0, 1.0, 2.0), (55, 68)),
@@ -164,8 +164,22 @@ class TestResize:
         for box, mask in zip(out["boxes"], out["masks"]):
             assert box.tolist() == mask_to_box(mask.numpy()).tolist()
 
-    def test_max_size(self):
-        assert T.Resize(40, max_size=50).output_size(48, 64) == (38, 50)
+    @pytest.mark.parametrize("size, max_size, shape", [
+        (40, 50, (48, 64)), (32, None, (48, 64)), (32, None, (64, 48)), (100, None, (333, 500)), (20, 30, (17, 101)),
+    ])
+    def test_output_size_is_torchvisions(self, size, max_size, shape):
+        from torchvision.transforms import v2
+
+        expected = v2.Resize(size, max_size=max_size)(torch.zeros(1, *shape)).shape[-2:]
+        assert T.Resize(size, max_size=max_size).output_size(*shape) == tuple(expected)
+
+    def test_max_size_is_refused_where_torchvision_refuses_it(self):
+        with pytest.raises(ValueError, match=r"max_size must be an int larger than size=40, instead got 40"):
+            T.Resize(40, max_size=40)
+        with pytest.raises(ValueError, match=r"max_size applies to an int size \(the shorter side\)"):
+            T.Resize((40, 50), max_size=60)
+        with pytest.raises(ValueError, match=r"max_size applies to an int size .*with scale=0.5"):
+            T.Resize(scale=0.5, max_size=60)
 
     def test_no_instances_and_bool_masks(self):
         # an image without objects is a valid sample: its (0, H, W) mask stack is resized too
@@ -190,6 +204,37 @@ class TestResize:
             T.Resize(scale=-1.0)
         with pytest.raises(TypeError, match="image must be a torch.Tensor"):
             T.Resize(scale=2.0)(np.zeros((3, 4, 4)), {})
+
+
+class TestTargetChecks:
+    @pytest.mark.parametrize("transform", [T.Resize(scale=0.5), T.Crop(0, 0, 20, 20), T.Pad(2), T.Zoom(16),
+                                           T.HorizontalFlip(p=1.0, reflections={1: -torch.eye(3), 2: -torch.eye(3)})])
+    @pytest.mark.parametrize("field, value, message", [
+        ("masks", lambda t: t["masks"][:, :, :-1], r"target\['masks'\] must have shape \(N, 48, 64\) to match the image, "
+                                                   r"instead got \(2, 48, 63\)"),
+        ("depth", lambda t: t["depth"][:-1], r"target\['depth'\] must have shape \(48, 64\) to match the image"),
+        ("labels", lambda t: t["labels"][:1], r"one entry per instance, instead got boxes 2, labels 1"),
+        ("boxes", lambda t: t["boxes"][:, :3], r"target\['boxes'\] must be an \(N, 4\) tensor, instead got \(2, 3\)"),
+        ("intrinsics", lambda t: t["intrinsics"][:2], r"target\['intrinsics'\] must be a \(3, 3\) tensor"),
+    ])
+    def test_fields_that_do_not_fit_the_image_are_refused(self, transform, field, value, message):
+        # resampled or cut as they are, they would stop matching the image silently
+        target = _target()
+        target[field] = value(target)
+        with pytest.raises(ValueError, match=message):
+            transform(_ramp_image(), target)
+
+    def test_a_crop_window_wholly_outside_the_image_is_zero(self):
+        image, out = T.Crop(200, 100, 16, 12)(_ramp_image(), _target())
+        assert image.shape == (3, 12, 16) and not image.any() and out["labels"].numel() == 0
+        assert out["depth"].shape == (12, 16) and not out["depth"].any()
+
+    @pytest.mark.parametrize("box", [[5.0, 5.0, 5.0, 9.0], [float("nan"), 1.0, 4.0, 4.0]])
+    def test_zoom_on_an_empty_or_nan_box_is_refused(self, box):
+        target = _target()
+        target["boxes"][0] = torch.tensor(box, dtype=torch.float64)
+        with pytest.raises(ValueError, match=r"Zoom: the box of instance 0, .* must be finite with x2 > x1"):
+            T.Zoom(16, instance=0)(_ramp_image(), target)
 
 
 class TestCrops:

@@ -80,6 +80,32 @@ def _check_image(image: object) -> Tensor:
     return image
 
 
+def _check_target(image: Tensor, target: Target, transform: str) -> None:
+    """The target fields a geometric transform maps must fit the image and each other: resampled
+    or cut otherwise, they would silently stop matching it."""
+    H, W = image.shape[-2:]
+    K = target.get("intrinsics")
+    if K is not None and (not isinstance(K, Tensor) or tuple(K.shape) != (3, 3)):
+        raise ValueError(f"{transform}: target['intrinsics'] must be a (3, 3) tensor, instead got "
+                         f"{tuple(K.shape) if isinstance(K, Tensor) else type(K).__name__}")
+    boxes = target.get("boxes")
+    if boxes is not None and (not isinstance(boxes, Tensor) or boxes.dim() != 2 or boxes.shape[-1] != 4):
+        raise ValueError(f"{transform}: target['boxes'] must be an (N, 4) tensor, instead got "
+                         f"{tuple(boxes.shape) if isinstance(boxes, Tensor) else type(boxes).__name__}")
+    lengths = {k: len(target[k]) for k in INSTANCE_KEYS if isinstance(target.get(k), Tensor)}
+    if len(set(lengths.values())) > 1:
+        raise ValueError(f"{transform}: the per-instance fields must have one entry per instance, instead got "
+                         + ", ".join(f"{k} {n}" for k, n in lengths.items()))
+    masks = target.get("masks")
+    if isinstance(masks, Tensor) and (masks.dim() != 3 or tuple(masks.shape[-2:]) != (H, W)):
+        raise ValueError(f"{transform}: target['masks'] must have shape (N, {H}, {W}) to match the image, "
+                         f"instead got {tuple(masks.shape)}")
+    depth = target.get("depth")
+    if isinstance(depth, Tensor) and tuple(depth.shape) != (H, W):
+        raise ValueError(f"{transform}: target['depth'] must have shape ({H}, {W}) to match the image, "
+                         f"instead got {tuple(depth.shape)}")
+
+
 def _pair(value: int | Sequence[int], name: str) -> tuple[int, int]:
     # (height, width) from an int or a pair, like torchvision.
     if isinstance(value, int):
@@ -182,13 +208,15 @@ def _clip_to_image(target: Target, height: int, width: int, before: Target | Non
 
 
 def _crop_dense(x: Tensor, left: int, top: int, width: int, height: int, fill: float = 0.0) -> Tensor:
-    # A window of the last two dims; parts outside the input are `fill`. F.pad crops with negative
-    # padding, so one call handles windows inside, across and outside the border.
+    # A window of the last two dims; parts outside the input are `fill` (a window inside, across
+    # or wholly outside the border: the overlap, if any, is copied).
     H, W = x.shape[-2:]
-    pad = (-left, left + width - W, -top, top + height - H)
-    if x.dim() == 2:
-        return F.pad(x[None], pad, value=fill)[0]
-    return F.pad(x, pad, value=fill)
+    out = x.new_full((*x.shape[:-2], height, width), fill)
+    x0, x1 = max(left, 0), min(left + width, W)
+    y0, y1 = max(top, 0), min(top + height, H)
+    if x1 > x0 and y1 > y0:
+        out[..., y0 - top:y1 - top, x0 - left:x1 - left] = x[..., y0:y1, x0:x1]
+    return out
 
 
 def _dense_fields(target: Target, fn: Callable[[Tensor, str], Tensor]) -> Target:
@@ -260,9 +288,10 @@ class Resize:
     pixel-centre map; depth values are never blended across an object edge).
 
     Args:
-        size: ``(height, width)``, or an int for the shorter side (aspect kept, as torchvision).
+        size: ``(height, width)``, or an int for the shorter side (aspect kept, the longer side
+            truncated to an integer, as torchvision).
         scale: a factor instead of ``size``.
-        max_size: with an int ``size``, the longer side is at most this.
+        max_size: with an int ``size`` (only), the longer side is at most this (larger than ``size``).
         antialias: antialias the image when shrinking.
 
     Example:
@@ -288,6 +317,13 @@ class Resize:
             raise ValueError(f"size must be positive, instead got {size}")
         if scale is not None and not (isinstance(scale, (int, float)) and scale > 0 and math.isfinite(scale)):
             raise ValueError(f"scale must be a positive number, instead got {scale!r}")
+        if max_size is not None:
+            if not isinstance(size, int):
+                raise ValueError(f"max_size applies to an int size (the shorter side), as in torchvision, instead "
+                                 f"got max_size={max_size!r} with {'scale' if size is None else 'size'}="
+                                 f"{scale if size is None else size!r}")
+            if not (isinstance(max_size, int) and max_size > size):
+                raise ValueError(f"max_size must be an int larger than size={size}, instead got {max_size!r}")
         self.size, self.scale, self.max_size, self.antialias = size, scale, max_size, antialias
 
     def output_size(self, height: int, width: int) -> tuple[int, int]:
@@ -296,14 +332,16 @@ class Resize:
             return max(1, round(height * self.scale)), max(1, round(width * self.scale))
         if isinstance(self.size, tuple):
             return self.size
+        # torchvision's _compute_resized_output_size: the longer side truncated, not rounded
         short, long = min(height, width), max(height, width)
-        new_short, new_long = self.size, round(self.size * long / short)
+        new_short, new_long = self.size, int(self.size * long / short)
         if self.max_size is not None and new_long > self.max_size:
-            new_short, new_long = round(self.max_size * new_short / new_long), self.max_size
+            new_short, new_long = int(self.max_size * new_short / new_long), self.max_size
         return (new_short, new_long) if height <= width else (new_long, new_short)
 
     def __call__(self, image: Tensor, target: Target) -> tuple[Tensor, Target]:
         _check_image(image)
+        _check_target(image, target, "Resize")
         H, W = image.shape[-2:]
         Ho, Wo = self.output_size(H, W)
         sx, sy = Wo / W, Ho / H
@@ -356,6 +394,7 @@ class Crop:
 
 def _crop(image: Tensor, target: Target, left: int, top: int, width: int, height: int) -> tuple[Tensor, Target]:
     _check_image(image)
+    _check_target(image, target, "Crop")
     image = _crop_dense(image, left, top, width, height)
     out = _map_target(target, 1.0, -float(left), 1.0, -float(top))
     out = _dense_fields(out, lambda x, key: _crop_dense(x, left, top, width, height))
@@ -419,6 +458,7 @@ class Pad:
 
     def __call__(self, image: Tensor, target: Target) -> tuple[Tensor, Target]:
         _check_image(image)
+        _check_target(image, target, "Pad")
         left, top, right, bottom = self.padding
         H, W = image.shape[-2:]
         image = _crop_dense(image, -left, -top, W + left + right, H + top + bottom, self.fill)
@@ -489,10 +529,15 @@ class Zoom:
             i = self.instance
         else:
             raise IndexError(f"Zoom instance {self.instance} is out of range for a target with {n} instances")
-        return [float(v) for v in boxes[i].tolist()]
+        box = [float(v) for v in boxes[i].tolist()]
+        if not (all(map(math.isfinite, box)) and box[2] > box[0] and box[3] > box[1]):
+            raise ValueError(f"Zoom: the box of instance {i}, {box}, must be finite with x2 > x1 and y2 > y1 to zoom "
+                             "on")
+        return box
 
     def __call__(self, image: Tensor, target: Target) -> tuple[Tensor, Target]:
         _check_image(image)
+        _check_target(image, target, "Zoom")
         H, W = image.shape[-2:]
         Ho, Wo = self.size
         x1, y1, x2, y2 = self._roi(target, H, W)
@@ -587,6 +632,7 @@ class HorizontalFlip:
 
     def __call__(self, image: Tensor, target: Target) -> tuple[Tensor, Target]:
         _check_image(image)
+        _check_target(image, target, "HorizontalFlip")
         if torch.rand(()) >= self.p:
             return image, target
         W = image.shape[-1]
