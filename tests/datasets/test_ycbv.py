@@ -280,6 +280,20 @@ class TestSynthetic:
             ds[0]
         assert ds.report.invalid == {} and not ds._bad
 
+    def test_a_colour_coded_label_image_is_refused(self, synthetic):
+        # its first channel alone would merge or drop classes
+        root, vdir = synthetic
+        label = np.zeros((SH, SW, 3), np.uint8)
+        label[2:5, 3:8] = (1, 0, 0)
+        label[7:10, 9:14] = (1, 3, 0)
+        cv2.imwrite(os.path.join(vdir, "000001-label.png"), label)
+        with pytest.raises(ValueError, match=r"000001-label.png: a label/mask image must hold one value per pixel "
+                                             r".*its 3 channels differ"):
+            YCBVideoDataset(root)[0]
+        grey = np.repeat(cv2.imread(os.path.join(vdir, "000002-label.png"), cv2.IMREAD_UNCHANGED)[..., None], 3, -1)
+        cv2.imwrite(os.path.join(vdir, "000002-label.png"), grey)  # equal channels: read as one
+        assert YCBVideoDataset(root, ["0007/000002"])[0][1]["labels"].tolist() == [2]
+
     def test_filtered_instances_are_counted_once_per_frame(self, synthetic):
         root, vdir = synthetic
         cv2.imwrite(os.path.join(vdir, "000002-label.png"), np.zeros((SH, SW), np.uint8))

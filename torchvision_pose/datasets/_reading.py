@@ -63,7 +63,14 @@ def read_label_image(path: str) -> np.ndarray:
     if img is None:
         raise _missing_or_undecodable(path, "label/mask")
     if img.ndim == 3:
-        # A mask saved as RGB(A) by an image editor: all colour channels carry the same value.
+        # A mask saved as RGB(A) by an image editor: all colour channels carry the same value. A
+        # colour-coded label image (or a palette PNG, which cv2 expands to colours) does not, and
+        # its first channel alone would merge or drop classes.
+        colour = img[..., :3]
+        if not (colour == colour[..., :1]).all():
+            raise ValueError(f"{path}: a label/mask image must hold one value per pixel (a single channel, or "
+                             f"equal colour channels), instead its {img.shape[2]} channels differ (colour-coded "
+                             "labels?)")
         img = img[..., 0]
     return img
 
