@@ -106,5 +106,7 @@ def test_score_threshold_lowers_the_checkpoints(tmp_path, tmp_path_factory, caps
     assert "(0 detected)" not in capsys.readouterr().out
     assert json.loads((tmp_path / "a" / "eval_info.json").read_text())["score_threshold"] == 1.0
     assert json.loads((tmp_path / "b" / "eval_info.json").read_text())["score_threshold"] == 0.0
-    assert main(["eval", "--checkpoint", str(path), "--output", str(tmp_path / "c"), "--score-threshold", "2"]) == 1
-    assert "score_threshold must be a number in [0, 1], instead got 2.0" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:  # refused by the argument parser, before the checkpoint is read
+        main(["eval", "--checkpoint", str(path), "--output", str(tmp_path / "c"), "--score-threshold", "2"])
+    assert e.value.code == 2
+    assert "argument --score-threshold: must be a number in [0, 1], instead got 2.0" in capsys.readouterr().err
