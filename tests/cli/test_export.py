@@ -82,7 +82,7 @@ def test_a_traced_export_refuses_images_of_another_size(tmp_path, tmp_path_facto
     with tiny.one_thread():
         export_model(model, objects, tmp_path / "m.pt", (image, target["intrinsics"]), method="trace")
         exported = torch.jit.load(str(tmp_path / "m.pt"))
-        with pytest.raises(torch.jit.Error, match=r"this traced export takes images of 96x72 pixels .*instead got 80x72"):
+        with pytest.raises(torch.jit.Error, match=r"takes images of 96x72 pixels .*instead got 80x72"):
             exported(image[:, :, :80].contiguous(), target["intrinsics"])
         other = samples[1][0]  # the same size, other content: computed by the graph
         assert max(compare_outputs(eager(other, target["intrinsics"]), exported(other, target["intrinsics"]))

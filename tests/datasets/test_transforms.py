@@ -210,8 +210,8 @@ class TestTargetChecks:
     @pytest.mark.parametrize("transform", [T.Resize(scale=0.5), T.Crop(0, 0, 20, 20), T.Pad(2), T.Zoom(16),
                                            T.HorizontalFlip(p=1.0, reflections={1: -torch.eye(3), 2: -torch.eye(3)})])
     @pytest.mark.parametrize("field, value, message", [
-        ("masks", lambda t: t["masks"][:, :, :-1], r"target\['masks'\] must have shape \(N, 48, 64\) to match the image, "
-                                                   r"instead got \(2, 48, 63\)"),
+        ("masks", lambda t: t["masks"][:, :, :-1],
+         r"target\['masks'\] must have shape \(N, 48, 64\) to match the image, instead got \(2, 48, 63\)"),
         ("depth", lambda t: t["depth"][:-1], r"target\['depth'\] must have shape \(48, 64\) to match the image"),
         ("labels", lambda t: t["labels"][:1], r"one entry per instance, instead got boxes 2, labels 1"),
         ("boxes", lambda t: t["boxes"][:, :3], r"target\['boxes'\] must be an \(N, 4\) tensor, instead got \(2, 3\)"),

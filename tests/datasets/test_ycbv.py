@@ -262,7 +262,8 @@ class TestSynthetic:
             with open(os.path.join(vdir, "000001-box.txt"), "a") as f:
                 f.write("b_obj nan 1 5 5\n")
         match = {"rotation": r"field 'poses'\[:, :3, 1\] is not a rotation matrix \(off by nan\)",
-                 "translation": r"field 'poses'\[:, 3, 1\] \(a translation\) must be finite, instead got \[0.0, 0.0, nan\]",
+                 "translation": r"field 'poses'\[:, 3, 1\] \(a translation\) must be finite, instead got "
+                                r"\[0.0, 0.0, nan\]",
                  "box": r"000001-box.txt: line 3 must be a finite box with x2 > x1 and y2 > y1, instead got 'b_obj nan"}
         with pytest.raises(ValueError, match=match[where]):
             YCBVideoDataset(root, box="file" if where == "box" else "label")[0]

@@ -90,7 +90,8 @@ def test_malformed_files(tmp_path):
     with pytest.raises(ValueError, match="r.csv:1: malformed number"):
         read_bop_results(path)
     path.write_text("1,5,2,0.8,1 0 0 0 nan 0 0 0 1,10 20 inf,1\n")  # float() reads both
-    with pytest.raises(ValueError, match=r"r.csv:1: R and t must be finite, instead got 1 0 0 0 nan 0 0 0 1; 10 20 inf"):
+    with pytest.raises(ValueError, match=r"r.csv:1: R and t must be finite, instead got 1 0 0 0 nan 0 0 0 1; "
+                                         r"10 20 inf"):
         read_bop_results(path)
     with pytest.raises(FileNotFoundError):
         read_bop_results(tmp_path / "missing.csv")

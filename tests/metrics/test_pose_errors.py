@@ -334,7 +334,8 @@ class TestRotationError:
                  object_points(), zeros)
         bad_row = torch.stack([torch.eye(4, dtype=torch.float64), flip.clone()])
         bad_row[1, 3, 0] = 0.5
-        with pytest.raises(ValueError, match=r"last row \[0, 0, 0, 1\], instead transform 1 has \[0.5, 0.0, 0.0, 1.0\]"):
+        with pytest.raises(ValueError, match=r"last row \[0, 0, 0, 1\], instead transform 1 has "
+                                             r"\[0.5, 0.0, 0.0, 1.0\]"):
             rotation_error(Re, Rg, bad_row)
 
     def test_against_scipy(self):

@@ -337,7 +337,8 @@ def example_input(checkpoint: dict[str, Any], objects: ObjectSet, *, image: str 
         if cfg.get("dataset", "synthetic") != "synthetic":
             # noise of the synthetic size would trace a model of another dataset on the wrong size
             raise ValueError(f"no example image: the run's {cfg['dataset']} data ({root}) is not on disk here; give "
-                             "--image with --intrinsics (an image of the size the export will see), or --image-size W H")
+                             "--image with --intrinsics (an image of the size the export will see), or "
+                             "--image-size W H")
         image_size = tuple(cfg.get("synthetic_size") or (0, 0))  # type: ignore[assignment]
         if not all(image_size):
             raise ValueError("no example image: give --image with --intrinsics, or --image-size W H")

@@ -346,10 +346,11 @@ def fit(
 
     ``on_evaluate(step)`` runs every ``eval_every`` steps and at the end (all ranks; returns
     scalar metrics); ``on_checkpoint(step, result)`` (``result`` the :class:`FitResult` so far: last
-    losses, last metrics, step times) runs every ``checkpoint_every`` steps and at
-    the end (all ranks; it writes on rank 0); at a step that also evaluates, once before the
-    evaluation (so that a failing one loses no weights) and once after it (with its metrics). ``metrics``: a resumed run's last evaluation, the
-    result's metrics until the next one (as an uninterrupted run's checkpoints hold it).
+    losses, last metrics, step times) runs every ``checkpoint_every`` steps and at the end (all
+    ranks; it writes on rank 0); at a step that also evaluates, once before the evaluation (so that
+    a failing one loses no weights) and once after it (with its metrics). ``metrics``: a resumed
+    run's last evaluation, the result's metrics until the next one (as an uninterrupted run's
+    checkpoints hold it).
 
     Raises:
         NonFiniteLossError: a loss term became NaN/inf; the rank(s) where it did saved the batch

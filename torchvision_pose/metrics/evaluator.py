@@ -791,8 +791,9 @@ def evaluate(
     dataset's order, or a mapping from ``(scene_id, image_id)`` to an image's prediction dict (what
     :func:`~torchvision_pose.metrics.bop_results_to_predictions` returns), looked up by the targets'
     ``scene_id`` and ``image_id``: an image without an entry has no estimate (its instances are
-    failures, as BOP scores them), an entry no image has is warned about. A :class:`~torchvision_pose.models.PoseRCNN` needs no wrapper: it is called
-    as ``model(images, intrinsics=Ks)`` (in eval mode; one in training mode is refused). Targets
+    failures, as BOP scores them), an entry no image has is warned about. A
+    :class:`~torchvision_pose.models.PoseRCNN` needs no wrapper: it is called as
+    ``model(images, intrinsics=Ks)`` (in eval mode; one in training mode is refused). Targets
     lacking ``image_size`` get it from the image's shape ``(C, H, W)``.
 
     Args:

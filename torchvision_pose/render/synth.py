@@ -218,7 +218,6 @@ class _ImageWriter:
         """Render image ``n`` and queue its files for writing; returns the record and the
         pending writes (so that encoding overlaps the next image's rendering)."""
         cfg = self.cfg
-        W, H = cfg["width"], cfg["height"]
         scene_id, im_id = divmod(n, cfg["images_per_scene"])
         try:
             scene = _draw_scene(cfg, self.scene_objects, self.K, self.backgrounds, n)
@@ -851,7 +850,7 @@ def generate_bop_dataset(
     if not replace_models:
         _check_models(root, meshes)
     if not resume:
-        _check_writable(root)
+        _check_writable(root)  # before removing anything
         # Every check passed: nothing was removed before. Whole scene folders go (a scene the new
         # split does not reach would be left without annotations; an image of another extension,
         # png before jpg, would be read with the new ones).
