@@ -257,6 +257,25 @@ def test_bad_inputs_are_named():
         TrainConfig.from_dict({"feature_cache": -1, "trainable": "pose"})
 
 
+def test_features_beyond_the_storage_dtypes_range_are_refused_not_stored_as_inf():
+    model = _model()
+    items = _items()
+    scaled = [items[0], (items[1][0] * 1e6, items[1][1])]  # huge pixels: features far beyond float16's 65504
+    model.eval()
+    with torch.no_grad():
+        live = model.backbone(model.transform([scaled[1][0]])[0].tensors)
+    model.train()
+    assert max(float(v.abs().max()) for v in live.values()) > torch.finfo(torch.float16).max  # the premise
+    with pytest.raises(ValueError, match=r"dataset item 1 \(draw 0\): the backbone's features reach .*beyond the "
+                                         r"largest torch.float16 \(6.55e\+04\).*feature_cache: 0"):
+        cache_pose_features(model, scaled)
+    cache = cache_pose_features(model, scaled, dtype=torch.float32)  # a wider dtype holds them
+    assert all(bool(torch.isfinite(flat).all()) for flat, _ in cache.items)
+    broken = [(torch.full_like(items[0][0], float("nan")), items[0][1])]
+    with pytest.raises(ValueError, match=r"dataset item 0 \(draw 0\): the backbone's features are not finite"):
+        cache_pose_features(model, broken, dtype=torch.float32)
+
+
 def _pose_stage(tmp_path, init, data, name, iterations, **extra):
     return TrainConfig.from_dict({
         "dataset": "synthetic", "data": str(data), "synthetic_images": 8, "synthetic_test_images": 4,

@@ -34,6 +34,7 @@ Example:
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 from collections import OrderedDict
@@ -117,6 +118,8 @@ def cache_pose_features(model: nn.Module, dataset: Any, *, copies: int = 1, seed
 
     Raises:
         MemoryError: the estimated cache is over ``max_bytes``.
+        ValueError: an image's features are not finite in ``dtype`` (beyond float16's 65504, or
+            nan/inf from the backbone), named by its dataset index.
     """
     if isinstance(copies, bool) or not isinstance(copies, int) or copies < 1:
         raise ValueError(f"copies must be an int >= 1, instead got {copies!r}")
@@ -152,6 +155,8 @@ def cache_pose_features(model: nn.Module, dataset: Any, *, copies: int = 1, seed
                 levels = [features[name][0] for name in names]
                 channels = levels[0].shape[0]
                 flat = torch.cat([lv.reshape(-1) for lv in levels]).to("cpu", dtype)
+                if not bool(torch.isfinite(flat).all()):
+                    _refuse_non_finite(levels, dtype, i, c)
                 entry = {k: resized[k].cpu() for k in POSE_TARGET_KEYS}
                 entry["image_size"] = torch.tensor(images.image_sizes[0], dtype=torch.int64)
                 entry["feature_shapes"] = torch.tensor([list(lv.shape[-2:]) for lv in levels], dtype=torch.int64)
@@ -164,6 +169,19 @@ def cache_pose_features(model: nn.Module, dataset: Any, *, copies: int = 1, seed
     finally:
         model.train(was_training)
     return FeatureCache(items, names, channels)
+
+
+def _refuse_non_finite(levels: Sequence[Tensor], dtype: torch.dtype, index: int, copy: int) -> None:
+    """Raise for features that are not finite in the storage dtype: out of its range, or already so."""
+    peak = max(float(lv.detach().abs().max()) for lv in levels)
+    where = f"feature_cache: dataset item {index} (draw {copy})"
+    if math.isfinite(peak):
+        raise ValueError(f"{where}: the backbone's features reach {peak:.4g}, beyond the largest {dtype} "
+                         f"({torch.finfo(dtype).max:.4g}) the cache stores: cache in a wider dtype "
+                         "(cache_pose_features(dtype=torch.bfloat16 or torch.float32)) or train the pose stage "
+                         "without a cache (feature_cache: 0)")
+    raise ValueError(f"{where}: the backbone's features are not finite (nan or inf) before caching: the "
+                     "detector's weights or the image are broken")
 
 
 def _available_memory() -> int | None:
