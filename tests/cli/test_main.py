@@ -51,3 +51,22 @@ def test_each_command_module_runs_as_tvpose_command(command):
                          text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.startswith(f"usage: tvpose {command}")
+
+
+@pytest.mark.parametrize("variable", [None, "0", "1"])
+def test_tvpose_traceback_shows_what_raised_the_one_line_error(variable, tmp_path, monkeypatch, capsys):
+    # A bug can raise the same ValueError as bad input; TVPOSE_TRACEBACK=1 re-raises it with its traceback.
+    if variable is None:
+        monkeypatch.delenv("TVPOSE_TRACEBACK", raising=False)
+    else:
+        monkeypatch.setenv("TVPOSE_TRACEBACK", variable)
+    (tmp_path / "empty").mkdir()
+    argv = ["synth", str(tmp_path / "out"), "--meshes", str(tmp_path / "empty"), "--unit", "mm", "--num-images", "1"]
+    if variable == "1":
+        with pytest.raises(ValueError, match="holds no mesh files") as e:
+            main(argv)
+        assert e.traceback[-1].path.name != "_args.py"  # raised where it happened, not in the reporter
+        return
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("tvpose synth: error: ") and "holds no mesh files" in err

@@ -551,12 +551,15 @@ class TestCLI:
         assert e.value.code == 0
         assert "tvpose synth data/demo_bop --demo-objects" in capsys.readouterr().out
 
-    def test_errors_are_one_line(self, tmp_path):
+    def test_errors_are_one_line(self, tmp_path, capsys):
         with pytest.raises(SystemExit, match="--unit is required"):
             main(["synth", str(tmp_path / "o"), "--meshes", str(tmp_path), "--num-images", "1"])
         (tmp_path / "empty").mkdir()
-        with pytest.raises(SystemExit, match="holds no mesh files"):
-            main(["synth", str(tmp_path / "o"), "--meshes", str(tmp_path / "empty"), "--unit", "mm", "--num-images", "1"])
+        capsys.readouterr()
+        assert main(["synth", str(tmp_path / "o"), "--meshes", str(tmp_path / "empty"), "--unit", "mm",
+                     "--num-images", "1"]) == 1
+        err = capsys.readouterr().err
+        assert err.startswith("tvpose synth: error: ") and "holds no mesh files" in err and "Traceback" not in err
         with pytest.raises(SystemExit):
             main(["synth", str(tmp_path / "o"), "--num-images", "1"])  # no object source
 

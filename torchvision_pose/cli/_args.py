@@ -3,7 +3,25 @@
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 from typing import Callable
+
+#: Set to 1 to see the traceback behind a ``tvpose <command>: error: ...`` line (a bug can raise
+#: the same ``ValueError`` as bad input).
+TRACEBACK_VARIABLE = "TVPOSE_TRACEBACK"
+
+
+def report_error(command: str, error: BaseException) -> int:
+    """Print ``tvpose <command>: error: <message>`` to stderr and return the exit status 1.
+
+    With the environment variable ``TVPOSE_TRACEBACK`` set (to anything but ``0``) the error is
+    raised again instead, with its traceback. Call it in the ``except`` clause.
+    """
+    if os.environ.get(TRACEBACK_VARIABLE, "0") not in ("", "0"):
+        raise error
+    print(f"tvpose {command}: error: {error}", file=sys.stderr)
+    return 1
 
 
 def _int_at_least(lowest: int, kind: str) -> Callable[[str], int]:

@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from torchvision_pose.cli._args import non_negative_int
+from torchvision_pose.cli._args import non_negative_int, report_error
 
 EXAMPLES = """\
 examples:
@@ -50,8 +50,7 @@ def run(args: argparse.Namespace) -> int:
         report = run_demo(args.output, quick=args.quick, seed=args.seed, device=args.device, workers=args.workers,
                           progress=args.progress)
     except USER_ERRORS as e:
-        print(f"tvpose demo: error: {e}", file=sys.stderr)
-        return 1
+        return report_error("demo", e)
     m = report.metrics
     print(f"demo finished in {report.seconds:.0f} s: ADD-S AUC {m.get('auc_adds', float('nan')):.1f}, "
           f"ADD(-S) < 0.1d {m.get('add_or_adds_0.1d', float('nan')):.1f}%")

@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from torchvision_pose.cli._args import non_negative_int, positive_int, unit_interval
+from torchvision_pose.cli._args import non_negative_int, positive_int, report_error, unit_interval
 
 EXAMPLES = """\
 examples:
@@ -60,8 +60,7 @@ def run(args: argparse.Namespace) -> int:
                                      workers=args.workers, max_images=args.max_images, matching=args.matching,
                                      score_threshold=args.score_threshold)
     except USER_ERRORS as e:
-        print(f"tvpose eval: error: {e}", file=sys.stderr)
-        return 1
+        return report_error("eval", e)
     overall = result["overall"]
     print(f"evaluated {result['num_images']} images, {result['num_instances']} instances "
           f"({result['num_matched']} detected)")

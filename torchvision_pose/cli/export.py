@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from torchvision_pose.cli._args import positive_int, unit_interval
+from torchvision_pose.cli._args import positive_int, report_error, unit_interval
 
 EXAMPLES = """\
 examples:
@@ -68,8 +68,7 @@ def run(args: argparse.Namespace) -> int:
                                 image_size=args.image_size)
         result = export_model(model, objects, args.output, example, format=args.format, method=args.method)
     except (*USER_ERRORS, ExportError) as e:
-        print(f"tvpose export: error: {e}", file=sys.stderr)
-        return 1
+        return report_error("export", e)
     for note in result.notes:
         print(f"note: {note}", file=sys.stderr)
     check = (f"matches eager mode on the example ({result.num_detections} detections, largest difference "

@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from torchvision_pose.cli._args import positive_int, unit_interval
+from torchvision_pose.cli._args import positive_int, report_error, unit_interval
 
 EXAMPLES = """\
 examples:
@@ -80,8 +80,7 @@ def run(args: argparse.Namespace) -> int:
             overlays=args.overlays, bop_csv=args.bop_csv, scene_id=args.scene_id, overwrite=args.overwrite,
         )
     except USER_ERRORS as e:
-        print(f"tvpose predict: error: {e}", file=sys.stderr)
-        return 1
+        return report_error("predict", e)
     print(f"{summary.num_images} images, {summary.num_detections} detections "
           f"({summary.seconds_per_image * 1000:.0f} ms per image): {summary.out_dir}/predictions/")
     if summary.bop_csv:

@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from torchvision_pose.cli._args import positive_int
+from torchvision_pose.cli._args import positive_int, report_error
 
 _EXAMPLE = """\
 examples:
@@ -102,9 +102,8 @@ def run(args: argparse.Namespace) -> int:
             background_dir=args.background_dir,
             image_format=args.image_format,
         )
-    except (ValueError, TypeError, OSError, RuntimeError) as e:
-        # bad input or no usable renderer: one line naming the problem, not a traceback
-        raise SystemExit(f"tvpose synth: error: {e}") from e
+    except (ValueError, TypeError, OSError, RuntimeError) as e:  # bad input or no usable renderer
+        return report_error("synth", e)
     print(
         f"{result.split_dir}: {result.num_images} images ({result.num_rendered} rendered, "
         f"{result.num_skipped} already there) with the {result.backend} backend"

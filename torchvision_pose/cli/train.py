@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from torchvision_pose.cli._args import report_error
 from torchvision_pose.engine.config import TrainConfig, add_config_arguments
 
 EXAMPLES = """\
@@ -101,8 +102,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = train(config_from_args(args))
     except USER_ERRORS as e:
-        print(f"tvpose train: error: {e}", file=sys.stderr)
-        return 1
+        return report_error("train", e)
     if not result.is_main:
         return 0
     print(f"trained {result.step} of {result.total_steps} iterations; checkpoint: {result.checkpoint}")
