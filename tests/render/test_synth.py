@@ -369,6 +369,44 @@ class TestOtherInputs:
         assert (r.num_rendered, r.num_skipped) == (1, 2)
 
 
+    def test_a_resume_whose_objects_look_or_rest_otherwise_is_refused(self, tmp_path):
+        # The geometry's digest is the same, but the images still to draw would show another
+        # texture or stand the object otherwise than the finished ones.
+        from PIL import Image
+
+        kw = {**SETTINGS, "num_images": 1, "objects_per_image": (1, 1)}
+        generate_bop_dataset(tmp_path / "d", demo_meshes(["can"]), **kw)
+        manifest = tmp_path / "d" / "tvpose_synth_train_pbr.json"
+        recorded = _json(manifest)["appearance"]
+        assert len(recorded) == 1 and len(next(iter(recorded.values()))) == 16  # obj_id -> digest
+        repainted = demo_meshes(["can"])
+        image = np.asarray(repainted[0].visual.material.image.convert("RGB")).copy()
+        image[0, 0] = 255 - image[0, 0]  # one texel
+        repainted[0].visual.material.image = Image.fromarray(image)
+        with pytest.raises(ValueError, match=r"generated with other settings \(appearance differ\)"):
+            generate_bop_dataset(tmp_path / "d", repainted, **{**kw, "num_images": 2})
+        tilted = demo_meshes(["can"])
+        tilted[0].metadata["rest_rotations"] = np.asarray(tilted[0].metadata.get("rest_rotations", np.eye(3)[None]))[
+            :, :, [1, 0, 2]] * np.array([1.0, 1.0, -1.0])  # another proper rotation: columns swapped, one negated
+        with pytest.raises(ValueError, match=r"\(appearance differ\)"):
+            generate_bop_dataset(tmp_path / "d", tilted, **{**kw, "num_images": 2})
+        # Another split of the same dataset shares models/: refused with its textures' name.
+        with pytest.raises(ValueError, match="other object textures, colours or rest rotations"):
+            generate_bop_dataset(tmp_path / "d", repainted, **{**kw, "split": "val", "seed": 5})
+        # The same objects: the resume goes on; a manifest from before the record resumes as before.
+        r = generate_bop_dataset(tmp_path / "d", demo_meshes(["can"]), **{**kw, "num_images": 2})
+        assert (r.num_rendered, r.num_skipped) == (1, 1)
+        old = _json(manifest)
+        del old["appearance"]
+        manifest.write_text(json.dumps(old))
+        r = generate_bop_dataset(tmp_path / "d", demo_meshes(["can"]), **{**kw, "num_images": 3})
+        assert (r.num_rendered, r.num_skipped) == (1, 2)
+        assert "appearance" in _json(manifest)  # rewritten by the resume
+        manifest.write_text(json.dumps(old))  # another split beside an old manifest: nothing to compare
+        r = generate_bop_dataset(tmp_path / "d", repainted, **{**kw, "split": "val", "seed": 5})
+        assert r.num_rendered == 1
+
+
 class TestEdgeCases:
     @pytest.mark.filterwarnings("ignore:invalid value encountered in divide:RuntimeWarning")  # trimesh, a sheet
     def test_a_flat_mesh_renders_with_the_full_sampler_and_is_refused_on_a_table(self, tmp_path):

@@ -55,7 +55,7 @@ import numpy as np
 import trimesh
 
 from torchvision_pose._files import atomic_write_text
-from torchvision_pose.render.backends import BACKENDS, RenderMesh, _mesh_texture, create_renderer
+from torchvision_pose.render.backends import BACKENDS, RenderMesh, _material_image, _mesh_texture, create_renderer
 from torchvision_pose.render.backgrounds import ImageFolder
 from torchvision_pose.render.meshes import (
     UNITS,
@@ -441,6 +441,32 @@ def _mesh_digest(m: trimesh.Trimesh) -> str:
     return h.hexdigest()[:16]
 
 
+def _appearance_digest(m: trimesh.Trimesh) -> str:
+    """A digest of what the geometry's digest leaves out and the images depend on: the texture
+    image and coordinates or the vertex / face colours, and ``metadata["rest_rotations"]`` (how
+    the tabletop sampler stands the object)."""
+    h = hashlib.sha1()
+    visual = m.visual
+    kind = getattr(visual, "kind", None)
+    h.update(f"{kind}\n".encode())
+    if kind == "texture":
+        image = _material_image(visual.material)
+        if image is not None:
+            h.update(f"{image.shape}\n".encode())
+            h.update(np.ascontiguousarray(image).tobytes())
+        if visual.uv is not None:
+            h.update(np.ascontiguousarray(visual.uv, np.float64).tobytes())
+    elif kind == "vertex":
+        h.update(np.ascontiguousarray(visual.vertex_colors, np.uint8).tobytes())
+    elif kind == "face":
+        h.update(np.ascontiguousarray(visual.face_colors, np.uint8).tobytes())
+    rest = m.metadata.get("rest_rotations")
+    if rest is not None:
+        h.update(b"rest_rotations\n")
+        h.update(np.ascontiguousarray(rest, np.float64).tobytes())
+    return h.hexdigest()[:16]
+
+
 def _bop_ply(mesh_mm: trimesh.Trimesh, texture_file: str | None) -> bytes:
     """A binary PLY as the BOP models are stored: ``x y z nx ny nz red green blue`` and, for a
     textured mesh, ``texture_u texture_v`` with a ``comment TextureFile`` (what bop_toolkit's
@@ -626,7 +652,11 @@ def _mp_context():
 
 
 #: What the splits of one dataset share: its ``camera.json`` and its ``models/``.
-_SHARED_SETTINGS = ("K", "width", "height", "depth_scale", "objects")
+_SHARED_SETTINGS = ("K", "width", "height", "depth_scale", "objects", "appearance")
+
+#: Manifest keys that earlier versions of the generator did not write: a manifest without one is
+#: taken as it is (its split is resumed, its models/ shared) rather than refused.
+_RECORDED_LATER = ("backgrounds", "appearance")
 
 
 #: What draws the images: two splits that agree on these and on the camera and objects hold the
@@ -642,12 +672,15 @@ def _check_other_splits(root: Path, split: str, cfg: dict) -> None:
         other = _read_json(path)
         if other.get("split") in (None, split):
             continue
-        diff = [k for k in _SHARED_SETTINGS if other.get(k) != cfg[k]]
+        diff = [k for k in _SHARED_SETTINGS
+                if (k in other or k not in _RECORDED_LATER) and other.get(k) != cfg[k]]
         if diff:
-            shown = {k: (other.get(k), cfg[k]) for k in diff if k != "objects"}
+            shown = {k: (other.get(k), cfg[k]) for k in diff if k not in ("objects", "appearance")}
             detail = ", ".join(f"{k} {a} there, {b} here" for k, (a, b) in shown.items())
             if "objects" in diff:
                 detail += (", " if detail else "") + "other objects (ids, names or meshes)"
+            elif "appearance" in diff:
+                detail += (", " if detail else "") + "other object textures, colours or rest rotations"
             raise ValueError(
                 f"{root} holds a '{other['split']}' split rendered with another camera or object set ({detail}); "
                 f"the splits of a dataset share its camera.json and models/, so render split '{split}' with the "
@@ -814,6 +847,9 @@ def generate_bop_dataset(
             {"obj_id": int(m.metadata["obj_id"]), "name": m.metadata["name"], "digest": _mesh_digest(m)}
             for m in meshes
         ],
+        # By obj_id: a texture, colours or rest rotations changed under the same geometry would
+        # draw the images still to render differently from the finished ones.
+        "appearance": {str(int(m.metadata["obj_id"])): _appearance_digest(m) for m in meshes},
     }
     # Image 0 as the renderer will draw it (the sampler's own checks of its options, a table too
     # small for the objects): a failure here would fail the render, after the files below are written.
@@ -830,8 +866,7 @@ def generate_bop_dataset(
         if resume:
             other_format = old.get("format") if old.get("format") != cfg["format"] else None
             ignored = ("backend", "format")
-            if "backgrounds" not in old:  # written before the manifest recorded the folder's images
-                ignored += ("backgrounds",)
+            ignored += tuple(k for k in _RECORDED_LATER if k not in old)
             diff = sorted(k for k in set(old) | set(cfg) if k not in ignored and old.get(k) != cfg.get(k))
             if diff:
                 raise ValueError(
