@@ -173,6 +173,26 @@ def test_resume_of_a_finished_checkpoint_into_a_new_folder_writes_the_checkpoint
     assert all(torch.equal(copied["model"][k], v) for k, v in original["model"].items() if torch.is_tensor(v))
 
 
+def test_resume_of_a_run_whose_final_evaluation_failed_evaluates_instead_of_reporting_old_metrics(
+        tmp_path, tmp_path_factory, capsys):
+    # The final step's checkpoint is saved before its evaluation; that evaluation failing (out of
+    # memory, say) left it marked, with the previous evaluation's metrics (none here).
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny.tiny_run(tmp_path_factory), run)
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    assert "evaluation_pending" not in ckpt and ckpt["metrics"]  # a finished run's: evaluated
+    ckpt_mod.save_checkpoint({**ckpt, "metrics": {}, "evaluation_pending": True}, run / "checkpoint.pt")
+    with tiny.one_thread():
+        assert main(["train", "--resume", str(run / "checkpoint.pt")]) == 0
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["step"] == tiny.ITERATIONS and "auc_adds" in summary["metrics"]
+    resumed = load_checkpoint(run / "checkpoint.pt")
+    assert "evaluation_pending" not in resumed and resumed["metrics"] == summary["metrics"]
+    assert all(torch.equal(resumed["model"][k], v) for k, v in ckpt["model"].items() if torch.is_tensor(v))
+
+
 def test_init_is_recorded_absolute_and_may_be_named_otherwise_on_resume(tmp_path, tmp_path_factory,
                                                                          monkeypatch):
     import shutil

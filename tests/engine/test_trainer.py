@@ -146,6 +146,39 @@ def test_an_evaluation_that_fails_loses_no_checkpoint(tmp_path):
     assert saved == [4]
 
 
+def test_a_resume_after_a_failed_evaluation_runs_it_first_also_when_no_step_is_left(tmp_path):
+    # The checkpoint saved before the failing evaluation is marked; a resume from it evaluates
+    # that step before anything else, and saves again with the metrics (not the stale ones).
+    model, opt, sched, sampler, loader = _setup(total=4)
+    saved = []
+
+    def evaluation_fails(step):
+        raise RuntimeError("CUDA out of memory in the evaluation")
+
+    with pytest.raises(RuntimeError, match="out of memory"):
+        fit(model, opt, sched, loader, sampler, total_steps=4, eval_every=2, on_evaluate=evaluation_fails,
+            checkpoint_every=2, metrics={"old": 1.0}, progress=False,
+            on_checkpoint=lambda step, result: saved.append((step, result.evaluation_pending, dict(result.metrics))))
+    assert saved == [(2, True, {"old": 1.0})]
+    for total, trained in ((2, 0), (4, 2)):  # at the end; midway
+        model, opt, sched, sampler, loader = _setup(total=4)
+        evaluated, saved = [], []
+        resumed = fit(model, opt, sched, loader, sampler, total_steps=total, start_step=2, eval_every=2,
+                      on_evaluate=lambda step: evaluated.append(step) or {"step": float(step)}, checkpoint_every=2,
+                      on_checkpoint=lambda step, result: saved.append((step, result.evaluation_pending,
+                                                                       dict(result.metrics))),
+                      metrics={"old": 1.0}, evaluate_first=True, progress=False)
+        assert evaluated[0] == 2 and resumed.step == total and len(resumed.step_times) == trained
+        assert saved[0] == (2, False, {"step": 2.0})
+        assert resumed.metrics == {"step": float(total)}
+    # Not marked: no evaluation before the first step, as before.
+    model, opt, sched, sampler, loader = _setup(total=4)
+    evaluated = []
+    fit(model, opt, sched, loader, sampler, total_steps=4, start_step=2, eval_every=2,
+        on_evaluate=lambda step: evaluated.append(step) or {}, progress=False)
+    assert evaluated == [4]
+
+
 def test_nonfinite_loss_stops_naming_the_term(tmp_path):
     model, opt, sched, sampler, loader = _setup(nan_at=2)
     with pytest.raises(NonFiniteLossError) as e:

@@ -80,10 +80,13 @@ def make_checkpoint(
     losses: Mapping[str, float] | None = None,
     step_time: Mapping[str, Any] | None = None,
     train_images: int | None = None,
+    evaluation_pending: bool = False,
 ) -> dict[str, Any]:
     """Assemble the checkpoint dict of a model (a ``DistributedDataParallel`` wrapper is
     unwrapped) and, for training, its optimizer, scheduler, AMP scaler and RNG states, and the
-    size of the training split (``train_images``; a resume checks it).
+    size of the training split (``train_images``; a resume checks it). ``evaluation_pending``:
+    saved just before the step's evaluation, whose result ``metrics`` does not hold yet (a resume
+    runs it first).
 
     Example:
         >>> objs = ObjectSet.from_points([torch.rand(50, 3) * 0.1], names=["cube"], num_points=8)
@@ -119,6 +122,8 @@ def make_checkpoint(
         ckpt["rng"] = rng
     if train_images is not None:
         ckpt["train_images"] = int(train_images)
+    if evaluation_pending:
+        ckpt["evaluation_pending"] = True
     return ckpt
 
 

@@ -273,6 +273,8 @@ class FitResult:
     losses: dict[str, float] = field(default_factory=dict)
     metrics: dict[str, float] = field(default_factory=dict)
     step_times: list[float] = field(default_factory=list)
+    #: True while ``on_checkpoint`` saves a step before that step's evaluation has run.
+    evaluation_pending: bool = False
 
     @property
     def mean_step_time(self) -> float:
@@ -337,6 +339,7 @@ def fit(
     diagnostic_dir: str | os.PathLike | None = None,
     progress: bool = True,
     metrics: Mapping[str, float] | None = None,
+    evaluate_first: bool = False,
 ) -> FitResult:
     """Train from ``start_step`` to ``total_steps`` optimizer steps.
 
@@ -348,9 +351,11 @@ def fit(
     scalar metrics); ``on_checkpoint(step, result)`` (``result`` the :class:`FitResult` so far: last
     losses, last metrics, step times) runs every ``checkpoint_every`` steps and at the end (all
     ranks; it writes on rank 0); at a step that also evaluates, once before the evaluation (so that
-    a failing one loses no weights) and once after it (with its metrics). ``metrics``: a resumed
-    run's last evaluation, the result's metrics until the next one (as an uninterrupted run's
-    checkpoints hold it).
+    a failing one loses no weights; ``result.evaluation_pending`` is then True) and once after it
+    (with its metrics). ``metrics``: a resumed run's last evaluation, the result's metrics until
+    the next one (as an uninterrupted run's checkpoints hold it). ``evaluate_first``: the resumed
+    checkpoint was saved before its step's evaluation finished, so that evaluation runs (and the
+    checkpoint is saved again) before training goes on, also when no step is left.
 
     Raises:
         NonFiniteLossError: a loss term became NaN/inf; the rank(s) where it did saved the batch
@@ -364,8 +369,15 @@ def fit(
     bar = ProgressBar(total_steps, initial=min(step, total_steps), enabled=progress and dist.is_main,
                       echo=dist.is_main)
     global_batch = sampler.batch_size * dist.world_size
-    model.train()
     try:
+        if evaluate_first and on_evaluate is not None:
+            result.metrics = on_evaluate(step)
+            if result.metrics:
+                bar.write(f"step {step} (its evaluation, left by the interrupted run): "
+                          + ", ".join(f"{k} {v:.4g}" for k, v in result.metrics.items()))
+            if on_checkpoint is not None:
+                on_checkpoint(step, result)
+        model.train()
         while step < total_steps:
             epoch, start_batch = divmod(step, per_epoch)
             sampler.set_epoch(epoch, start_batch)
@@ -414,10 +426,13 @@ def fit(
                     _check_finite_parameters(model, step, lr)
                 if evaluate and save:
                     # First the weights: an evaluation that fails (out of memory, a full disk) must
-                    # not lose the step's checkpoint. Saved again below, with the new metrics.
+                    # not lose the step's checkpoint, marked so that a resume evaluates it. Saved
+                    # again below, with the new metrics.
+                    result.evaluation_pending = True
                     on_checkpoint(step, result)  # type: ignore[misc]
                 if evaluate:
                     result.metrics = on_evaluate(step)  # type: ignore[misc]
+                    result.evaluation_pending = False
                     model.train()
                     if result.metrics:
                         bar.write(f"step {step}: " + ", ".join(f"{k} {v:.4g}" for k, v in result.metrics.items()))
