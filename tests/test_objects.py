@@ -94,6 +94,22 @@ class TestObjectSet:
                                              r"start with it\)"):
             ObjectSet(["a"], torch.rand(1, 32, 3), symmetries=torch.stack([flip, torch.eye(4)])[None])
 
+    def test_integer_symmetries_are_taken_as_float_and_an_empty_set_is_refused(self):
+        flip = torch.diag(torch.tensor([-1, -1, 1, 1]))  # int64, as written by hand
+        symmetries = torch.stack([torch.eye(4, dtype=torch.int64), flip])[None]
+        objs = ObjectSet(["a"], torch.rand(1, 32, 3), symmetries=symmetries)
+        assert objs.symmetries.dtype == torch.float32 and objs.num_symmetries.tolist() == [2]
+        with pytest.raises(ValueError, match=r"symmetries must hold at least the identity per object \(S >= 1\), "
+                                             r"instead got shape \(1, 0, 4, 4\)"):
+            ObjectSet(["a"], torch.rand(1, 32, 3), symmetries=torch.zeros(1, 0, 4, 4),
+                      num_symmetries=torch.zeros(1, dtype=torch.long))
+
+    @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA: symmetries on another device than the CPU")
+    def test_symmetries_on_the_gpu_are_checked_there(self):
+        objs = ObjectSet.from_points([_box_points(0.1, 0.2, 0.3)], names=["cup"], num_points=32)
+        state = {k: v.cuda() if torch.is_tensor(v) else v for k, v in objs.to_dict().items()}
+        assert ObjectSet.from_dict(state).names == ["cup"]
+
     def test_state_dict_round_trip(self, tmp_path):
         objs = ObjectSet.from_points([_box_points(0.1, 0.2, 0.3)], names=["cup"], num_points=32)
         path = tmp_path / "o.pt"

@@ -307,8 +307,13 @@ class ObjectSet(nn.Module):
                 raise ValueError(f"{field} must have shape {shape}, instead got {tuple(value.shape)}")
         if symmetries.dim() != 4 or symmetries.shape[0] != C or symmetries.shape[2:] != (4, 4):
             raise ValueError(f"symmetries must have shape ({C}, S, 4, 4), instead got {tuple(symmetries.shape)}")
+        if symmetries.shape[1] < 1:
+            raise ValueError(f"symmetries must hold at least the identity per object (S >= 1), instead got "
+                             f"shape {tuple(symmetries.shape)}")
+        symmetries = symmetries.detach().to(torch.float32, copy=True)  # integer matrices too, as before
         check_symmetry_transforms(check_finite(symmetries, "symmetries"), "symmetries")
-        first = (symmetries[:, 0].double() - torch.eye(4, dtype=torch.float64)).abs().amax(dim=(-1, -2))
+        eye = torch.eye(4, dtype=torch.float64, device=symmetries.device)
+        first = (symmetries[:, 0].double() - eye).abs().amax(dim=(-1, -2))
         if C and bool((first > 1e-6).any()):
             i = int(torch.nonzero(first > 1e-6)[0])
             raise ValueError(f"symmetries[{i}, 0] must be the identity (each object's transforms start with it), "
@@ -324,7 +329,7 @@ class ObjectSet(nn.Module):
         self.register_buffer("corners", box_corners(points))
         self.register_buffer("ref_sizes", ref_sizes.detach().to(torch.float32, copy=True))
         self.register_buffer("symmetric", symmetric.detach().to(torch.bool, copy=True))
-        self.register_buffer("symmetries", symmetries.detach().to(torch.float32, copy=True))
+        self.register_buffer("symmetries", symmetries)  # the float32 copy made above
         self.register_buffer("num_symmetries", num_symmetries.detach().to(torch.long, copy=True))
         self.register_buffer("obj_ids", obj_ids.detach().to(torch.long, copy=True))
 
