@@ -169,13 +169,29 @@ class TestDeterminismAndResume:
         copy = tmp_path / "ds"
         shutil.copytree(root, copy)
         stamps = {p: p.stat().st_mtime_ns for p in copy.rglob("*")}
-        for p in copy.rglob("*"):
-            if p.is_file():
-                os.utime(p, ns=(1, 1))
+        for p in [*copy.rglob("*"), copy]:
+            os.utime(p, ns=(1, 1))
         r = generate_bop_dataset(copy, demo_meshes(), **SETTINGS)
         assert (r.num_rendered, r.num_skipped) == (0, NUM)
         assert sorted(copy.rglob("*")) == sorted(stamps)  # no file added
-        assert all(p.stat().st_mtime_ns == 1 for p in copy.rglob("*") if p.is_file())  # none rewritten
+        # None rewritten, and no folder's entries changed: not even a write probe made and removed
+        # (which a read-only mount refuses; this test runs as any user, so it cannot make one).
+        assert all(p.stat().st_mtime_ns == 1 for p in [*copy.rglob("*"), copy])
+
+    def test_a_regeneration_that_cannot_remove_the_old_scenes_stops(self, dataset, tmp_path, monkeypatch):
+        # Old images left in place would be taken as finished under the new settings.
+        from torchvision_pose.render import synth
+
+        root, _ = dataset
+        copy = tmp_path / "ds"
+        shutil.copytree(root, copy)
+
+        def refused(path, *args, **kwargs):
+            raise PermissionError(13, "Permission denied", str(path))
+
+        monkeypatch.setattr(synth.shutil, "rmtree", refused)
+        with pytest.raises(PermissionError, match="Permission denied"):
+            generate_bop_dataset(copy, demo_meshes(), resume=False, **{**SETTINGS, "seed": 4})
 
     def test_resume_with_fewer_images_than_the_split_holds_is_refused(self, dataset, tmp_path):
         # Asked for fewer images than are there, resuming would keep them all: a training run
