@@ -372,7 +372,8 @@ class TestOtherInputs:
         manifest = tmp_path / "d" / "tvpose_synth_train_pbr.json"
         assert _json(manifest)["backgrounds"]["images"] == 1
         cv2.imwrite(str(bg / "b.png"), np.full((40, 60, 3), (200, 10, 30), np.uint8))
-        with pytest.raises(ValueError, match=r"generated with other settings \(backgrounds differ\)"):
+        with pytest.raises(ValueError, match=r"generated with other settings \(backgrounds \(1 images there, 2 "
+                                             r"here\) differ\)"):
             generate_bop_dataset(tmp_path / "d", demo_meshes(["can"]), **{**kw, "num_images": 2})
         (bg / "b.png").unlink()  # the same folder again: the resume goes on
         r = generate_bop_dataset(tmp_path / "d", demo_meshes(["can"]), **{**kw, "num_images": 2})
@@ -399,15 +400,16 @@ class TestOtherInputs:
         image = np.asarray(repainted[0].visual.material.image.convert("RGB")).copy()
         image[0, 0] = 255 - image[0, 0]  # one texel
         repainted[0].visual.material.image = Image.fromarray(image)
-        with pytest.raises(ValueError, match=r"generated with other settings \(appearance differ\)"):
+        with pytest.raises(ValueError, match=r"generated with other settings \(appearance of obj_ids 1 differ\)"):
             generate_bop_dataset(tmp_path / "d", repainted, **{**kw, "num_images": 2})
         tilted = demo_meshes(["can"])
         tilted[0].metadata["rest_rotations"] = np.asarray(tilted[0].metadata.get("rest_rotations", np.eye(3)[None]))[
             :, :, [1, 0, 2]] * np.array([1.0, 1.0, -1.0])  # another proper rotation: columns swapped, one negated
-        with pytest.raises(ValueError, match=r"\(appearance differ\)"):
+        with pytest.raises(ValueError, match=r"\(rest_rotations of obj_ids 1 differ\)"):
             generate_bop_dataset(tmp_path / "d", tilted, **{**kw, "num_images": 2})
-        # Another split of the same dataset shares models/: refused with its textures' name.
-        with pytest.raises(ValueError, match="other object textures, colours or rest rotations"):
+        # Another split of the same dataset shares models/ (textures, not rest rotations): refused
+        # for a repainted object, not for one stood otherwise.
+        with pytest.raises(ValueError, match="other textures or colours of obj_ids 1"):
             generate_bop_dataset(tmp_path / "d", repainted, **{**kw, "split": "val", "seed": 5})
         # The same objects: the resume goes on; a manifest from before the record resumes as before.
         r = generate_bop_dataset(tmp_path / "d", demo_meshes(["can"]), **{**kw, "num_images": 2})
@@ -421,6 +423,9 @@ class TestOtherInputs:
         manifest.write_text(json.dumps(old))  # another split beside an old manifest: nothing to compare
         r = generate_bop_dataset(tmp_path / "d", repainted, **{**kw, "split": "val", "seed": 5})
         assert r.num_rendered == 1
+        other = tmp_path / "e"
+        generate_bop_dataset(other, demo_meshes(["can"]), **kw)
+        assert generate_bop_dataset(other, tilted, **{**kw, "split": "val", "seed": 6}).num_rendered == 1
 
 
 class TestEdgeCases:
@@ -477,6 +482,27 @@ class TestEdgeCases:
         monkeypatch.setitem(synth.SAMPLERS, "full", fails_on_image_1)
         with pytest.raises(ValueError, match=r"image 1 \(scene 0, im_id 1\) of seed 3 cannot be drawn: no spot"):
             generate_bop_dataset(tmp_path / "d", demo_meshes(["can"]), sampler="full", **{**SETTINGS, "num_images": 2})
+
+    def test_a_sampler_taking_any_options_gets_them_unchecked_and_its_errors_keep_their_cause(self, tmp_path,
+                                                                                             monkeypatch):
+        import torchvision_pose.render.synth as synth
+
+        full, seen = synth.SAMPLERS["full"], []
+
+        def flexible(*args, **options):  # a user's sampler in SAMPLERS, checking its options itself
+            label = options.pop("label")
+            if not isinstance(label, str):
+                raise TypeError(f"label must be a str, instead got {label!r}")
+            seen.append(label)
+            return full(*args, **options)
+
+        monkeypatch.setitem(synth.SAMPLERS, "full", flexible)
+        kw = {**SETTINGS, "num_images": 1, "sampler": "full"}
+        generate_bop_dataset(tmp_path / "d", demo_meshes(["can"]), **kw, sampler_options={"label": "x"})
+        assert seen and set(seen) == {"x"}
+        with pytest.raises(ValueError, match="cannot draw image 0 .*label must be a str") as e:
+            generate_bop_dataset(tmp_path / "e", demo_meshes(["can"]), **kw, sampler_options={"label": 3})
+        assert isinstance(e.value.__cause__, TypeError)  # TVPOSE_TRACEBACK shows where it came from
 
     def test_sampler_options_as_tuples_and_numpy_numbers_resume(self, tmp_path):
         kw = {**SETTINGS, "num_images": 1, "sampler_options": {"elevation_deg": (30.0, 60.0),
@@ -563,7 +589,8 @@ class TestBadInput:
                                   r"instead got 15"),
             ({"visib_delta": -0.01}, r"visib_delta must be in \(0, 0.1\] metres"),
             ({"depth_scale": float("inf")}, r"depth_scale must be a finite number > 0 .*instead got inf"),
-            ({"depth_scale": 10.0}, r"depth_scale must be at most half of visib_delta \(15 mm\).*instead got 10.0"),
+            ({"depth_scale": 10.0}, r"depth_scale must be at most 7.5 \(mm per unit: half of visib_delta, 15 mm\).*"
+                                    r"instead got 10.0"),
             ({"sampler_options": {"elevation": 30}},
              r"sampler_options: the 'tabletop' sampler takes \['elevation_deg', .*\], instead got \['elevation'\]"),
             ({"sampler_options": {"max_tries": 0}},

@@ -171,6 +171,8 @@ def _is_number(value: Any) -> bool:
 def _check_sampler_options(sampler: str, options: dict[str, Any]) -> None:
     """Refuse an option the sampler does not take, naming the ones it does."""
     params = inspect.signature(SAMPLERS[sampler]).parameters
+    if any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        return  # a sampler taking **options checks them itself
     accepted = [name for name, p in params.items() if p.kind is p.KEYWORD_ONLY and name not in _SAMPLER_ARGS]
     unknown = sorted(set(options) - set(accepted))
     if unknown:
@@ -442,9 +444,8 @@ def _mesh_digest(m: trimesh.Trimesh) -> str:
 
 
 def _appearance_digest(m: trimesh.Trimesh) -> str:
-    """A digest of what the geometry's digest leaves out and the images depend on: the texture
-    image and coordinates or the vertex / face colours, and ``metadata["rest_rotations"]`` (how
-    the tabletop sampler stands the object)."""
+    """A digest of how a mesh looks beyond its geometry (which ``models/`` also holds): its
+    texture image and coordinates, or its vertex / face colours."""
     h = hashlib.sha1()
     visual = m.visual
     kind = getattr(visual, "kind", None)
@@ -460,11 +461,16 @@ def _appearance_digest(m: trimesh.Trimesh) -> str:
         h.update(np.ascontiguousarray(visual.vertex_colors, np.uint8).tobytes())
     elif kind == "face":
         h.update(np.ascontiguousarray(visual.face_colors, np.uint8).tobytes())
-    rest = m.metadata.get("rest_rotations")
-    if rest is not None:
-        h.update(b"rest_rotations\n")
-        h.update(np.ascontiguousarray(rest, np.float64).tobytes())
     return h.hexdigest()[:16]
+
+
+def _rest_digest(m: trimesh.Trimesh) -> str | None:
+    """A digest of ``metadata["rest_rotations"]``, how the tabletop sampler stands the object
+    (``None`` without it: the sampler then finds the mesh's stable poses, from its geometry)."""
+    rest = m.metadata.get("rest_rotations")
+    if rest is None:
+        return None
+    return hashlib.sha1(np.ascontiguousarray(rest, np.float64).tobytes()).hexdigest()[:16]
 
 
 def _bop_ply(mesh_mm: trimesh.Trimesh, texture_file: str | None) -> bytes:
@@ -656,12 +662,27 @@ _SHARED_SETTINGS = ("K", "width", "height", "depth_scale", "objects", "appearanc
 
 #: Manifest keys that earlier versions of the generator did not write: a manifest without one is
 #: taken as it is (its split is resumed, its models/ shared) rather than refused.
-_RECORDED_LATER = ("backgrounds", "appearance")
+_RECORDED_LATER = ("backgrounds", "appearance", "rest_rotations")
 
 
 #: What draws the images: two splits that agree on these and on the camera and objects hold the
 #: same scenes (in other backgrounds at most).
 _DRAW_SETTINGS = ("seed", "sampler", "sampler_options", "objects_per_image")
+
+
+def _changed_ids(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
+    """The obj_ids (manifest keys) whose recorded digest differs between two manifests."""
+    return [k for k in sorted(set(old) | set(new), key=int) if old.get(k) != new.get(k)]
+
+
+def _describe_change(key: str, old: Any, new: Any) -> str:
+    """A manifest key that differs, with which objects or how many background images."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        if key in ("appearance", "rest_rotations"):
+            return f"{key} of obj_ids {', '.join(_changed_ids(old, new))}"
+        if key == "backgrounds":
+            return f"backgrounds ({old.get('images')} images there, {new.get('images')} here)"
+    return key
 
 
 def _check_other_splits(root: Path, split: str, cfg: dict) -> None:
@@ -680,7 +701,8 @@ def _check_other_splits(root: Path, split: str, cfg: dict) -> None:
             if "objects" in diff:
                 detail += (", " if detail else "") + "other objects (ids, names or meshes)"
             elif "appearance" in diff:
-                detail += (", " if detail else "") + "other object textures, colours or rest rotations"
+                detail += ((", " if detail else "") + "other textures or colours of obj_ids "
+                           + ", ".join(_changed_ids(other["appearance"], cfg["appearance"])))
             raise ValueError(
                 f"{root} holds a '{other['split']}' split rendered with another camera or object set ({detail}); "
                 f"the splits of a dataset share its camera.json and models/, so render split '{split}' with the "
@@ -813,8 +835,9 @@ def generate_bop_dataset(
         raise ValueError(f"depth_scale must be a finite number > 0 (millimetres per unit of the depth PNGs), "
                          f"instead got {depth_scale!r}")
     if depth_scale > 500 * visib_delta:
-        raise ValueError(f"depth_scale must be at most half of visib_delta ({1000 * visib_delta:g} mm): the "
-                         f"visibility test reads depths quantized to depth_scale mm, instead got {depth_scale!r}")
+        raise ValueError(f"depth_scale must be at most {500 * visib_delta:g} (mm per unit: half of visib_delta, "
+                         f"{1000 * visib_delta:g} mm): the visibility test reads depths quantized to depth_scale mm, "
+                         f"instead got {depth_scale!r}")
     _check_sampler_options(sampler, sampler_options)
     # Fail now, with its clear message, rather than in a worker; the manifest records which images
     # the draws choose among (image n picks the i-th file of the sorted list).
@@ -847,9 +870,11 @@ def generate_bop_dataset(
             {"obj_id": int(m.metadata["obj_id"]), "name": m.metadata["name"], "digest": _mesh_digest(m)}
             for m in meshes
         ],
-        # By obj_id: a texture, colours or rest rotations changed under the same geometry would
-        # draw the images still to render differently from the finished ones.
+        # By obj_id: a texture, colours or (tabletop) rest rotations changed under the same geometry
+        # would draw the images still to render otherwise than the finished ones.
         "appearance": {str(int(m.metadata["obj_id"])): _appearance_digest(m) for m in meshes},
+        "rest_rotations": {str(int(m.metadata["obj_id"])): _rest_digest(m) for m in meshes}
+        if sampler == "tabletop" else None,
     }
     # Image 0 as the renderer will draw it (the sampler's own checks of its options, a table too
     # small for the objects): a failure here would fail the render, after the files below are written.
@@ -857,7 +882,7 @@ def generate_bop_dataset(
         _draw_scene(cfg, scene_objects, K, backgrounds_folder, 0)
     except (TypeError, ValueError) as e:
         raise ValueError(f"the {sampler!r} sampler cannot draw image 0 with these settings "
-                         f"(sampler_options {sampler_options}): {e}") from None
+                         f"(sampler_options {sampler_options}): {e}") from e
 
     manifest_path = root / f"tvpose_synth_{split}.json"
     other_format = None  # the format of a split written by another version of the generator
@@ -869,8 +894,9 @@ def generate_bop_dataset(
             ignored += tuple(k for k in _RECORDED_LATER if k not in old)
             diff = sorted(k for k in set(old) | set(cfg) if k not in ignored and old.get(k) != cfg.get(k))
             if diff:
+                changes = ", ".join(_describe_change(k, old.get(k), cfg.get(k)) for k in diff)
                 raise ValueError(
-                    f"{root} holds a '{split}' split generated with other settings ({', '.join(diff)} differ); "
+                    f"{root} holds a '{split}' split generated with other settings ({changes} differ); "
                     "use the same settings to resume, resume=False (tvpose synth --no-resume) to regenerate it, "
                     "or another out_dir"
                 )
