@@ -201,6 +201,28 @@ class TestFull:
                     assert not _overlap(hulls[a], hulls[b])
             assert min(h[:, 2].min() for h in hulls) > 0.05
 
+    @pytest.mark.parametrize("margin", [0.3, -0.2])
+    def test_object_centres_keep_the_margin_or_may_leave_the_image_by_a_negative_one(self, demo, K_small, margin):
+        _, objects = demo
+        rng = np.random.default_rng(5)
+        uv = []
+        for _ in range(60):
+            s = sample_full_scene(rng, objects, K_small, W, H, num_objects=2, margin=margin)
+            for i, R, t in zip(s.object_indices, s.R_m2c, s.t_m2c):
+                c = R @ objects[i].centre + t
+                uv.append((K_small @ c)[:2] / c[2])
+        u, v = np.asarray(uv).T
+        assert u.min() >= margin * W - 1e-6 and u.max() <= (1 - margin) * (W - 1) + 1e-6
+        assert v.min() >= margin * H - 1e-6 and v.max() <= (1 - margin) * (H - 1) + 1e-6
+        if margin < 0:  # some of them outside the image: objects cut by its border
+            assert ((u < 0) | (u > W - 1) | (v < 0) | (v > H - 1)).mean() > 0.1
+
+    @pytest.mark.parametrize("margin", [0.5, -0.5, float("nan")])
+    def test_a_margin_leaving_no_room_is_refused(self, demo, K_small, margin):
+        _, objects = demo
+        with pytest.raises(ValueError, match=r"margin must be in \(-0.5, 0.5\), instead got"):
+            sample_full_scene(np.random.default_rng(0), objects, K_small, W, H, num_objects=1, margin=margin)
+
     def test_deterministic(self, demo, K_small):
         _, objects = demo
         _same(sample_full_scene(np.random.default_rng(9), objects, K_small, W, H, num_objects=3),

@@ -473,7 +473,9 @@ def sample_full_scene(
         num_objects: instances (fewer if no free spot is found in ``max_tries`` attempts each).
         backgrounds: images for the backdrop (default: procedural).
         object_scale: range of the fraction of ``min(width, height)`` an object's diameter spans.
-        margin: object centres project at least ``margin * size`` pixels inside the image.
+        margin: object centres project at least ``margin * size`` pixels inside the image; a
+            negative one, down to -0.5 (excluded), lets them fall that far outside (objects cut by
+            the image border).
         max_tries: attempts per object.
 
     Returns:
@@ -488,8 +490,8 @@ def sample_full_scene(
     """
     K = _check_camera(K, width, height)
     _check_max_tries(max_tries)
-    if not 0 <= margin < 0.5:
-        raise ValueError(f"margin must be in [0, 0.5), instead got {margin!r}")
+    if not -0.5 < margin < 0.5:  # NaN too
+        raise ValueError(f"margin must be in (-0.5, 0.5), instead got {margin!r}")
     idx = _pick_objects(rng, len(objects), num_objects)
     Kinv = np.linalg.inv(K)
     placed_idx, Rs, ts, spheres = [], [], [], []
