@@ -177,11 +177,11 @@ def check_symmetry_transforms(T: Tensor, name: str = "symmetries") -> Tensor:
     R = Tf[..., :3, :3].reshape(-1, 3, 3)
     check_rotations(R, f"the rotation blocks of {name}")
     last = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=Tf.dtype, device=T.device)
-    bad = (Tf[..., 3, :] - last).abs().amax(dim=-1).reshape(-1) > 1e-6
+    bad = (Tf[..., 3, :] - last).abs().amax(dim=-1) > 1e-6
     if bool(bad.any()):
-        i = int(torch.nonzero(bad)[0])
-        raise ValueError(f"{name} must be rigid transforms with last row [0, 0, 0, 1], instead transform {i} has "
-                         f"{Tf[..., 3, :].reshape(-1, 4)[i].tolist()}")
+        index = [int(j) for j in torch.nonzero(bad)[0]]
+        raise ValueError(f"{name} must be rigid transforms with last row [0, 0, 0, 1], instead {name}"
+                         f"[{', '.join(map(str, index))}] has {Tf[tuple(index)][3].tolist()}")
     eye = torch.eye(4, dtype=Tf.dtype, device=T.device)
     has_identity = ((Tf - eye).abs().amax(dim=(-1, -2)) <= 1e-6).any(dim=-1).reshape(-1)
     if not bool(has_identity.all()):

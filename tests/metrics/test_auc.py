@@ -107,10 +107,12 @@ class TestYcbvAuc:
                 ycbv_auc([0.1], max_threshold=bad)
 
     def test_thresholds_and_limits_of_the_accuracies_are_checked(self):
-        with pytest.raises(ValueError, match=r"thresholds must not hold NaN"):
-            accuracy_curve([0.01], [0.0, float("nan")])  # NaN compared as 100 % before
+        with pytest.raises(ValueError, match=r"thresholds must not hold NaN, instead got NaN at index 6 of 7"):
+            accuracy_curve([0.01], [0.0] * 6 + [float("nan")])  # NaN compared as 100 % before
         with pytest.raises(ValueError, match=r"factor must be a finite number > 0, instead got -0.1"):
             add_accuracy([0.01], [0.1], factor=-0.1)
+        with pytest.raises(ValueError, match=r"factor must be a finite number > 0, instead got -1"):
+            add_accuracy([], [], factor=-1)  # as the other accuracies, also without errors
         with pytest.raises(ValueError, match=r"max_degrees must be a finite number > 0, instead got True"):
             rete_accuracy([1.0], [0.01], max_degrees=True)
         with pytest.raises(ValueError, match=r"max_pixels must be a finite number > 0, instead got 0"):

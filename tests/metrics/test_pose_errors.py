@@ -334,9 +334,12 @@ class TestRotationError:
                  object_points(), zeros)
         bad_row = torch.stack([torch.eye(4, dtype=torch.float64), flip.clone()])
         bad_row[1, 3, 0] = 0.5
-        with pytest.raises(ValueError, match=r"last row \[0, 0, 0, 1\], instead transform 1 has "
+        with pytest.raises(ValueError, match=r"last row \[0, 0, 0, 1\], instead symmetries\[1\] has "
                                              r"\[0.5, 0.0, 0.0, 1.0\]"):
             rotation_error(Re, Rg, bad_row)
+        per_instance = torch.stack([torch.stack([torch.eye(4, dtype=torch.float64), flip]), bad_row])  # (N, S, 4, 4)
+        with pytest.raises(ValueError, match=r"instead symmetries\[1, 1\] has \[0.5, 0.0, 0.0, 1.0\]"):
+            rotation_error(Re, Rg, per_instance)  # the instance and the transform, not a flat index
 
     def test_against_scipy(self):
         Ra, _ = random_poses(6, 19)

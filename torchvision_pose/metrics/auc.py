@@ -192,7 +192,8 @@ def accuracy_curve(
     d = _as_errors(errors)
     th = np.asarray(thresholds, dtype=np.float64).reshape(-1)
     if np.isnan(th).any():
-        raise ValueError(f"thresholds must not hold NaN, instead got {th.tolist()[:5]}")
+        first = int(np.flatnonzero(np.isnan(th))[0])
+        raise ValueError(f"thresholds must not hold NaN, instead got NaN at index {first} of {th.size}")
     if d.size == 0:
         _empty("accuracy_curve")
         return np.full(th.shape, np.nan)
@@ -242,10 +243,11 @@ def add_accuracy(
         50.0
     """
     d = _as_errors(errors)
+    factor = _positive(factor, "factor")  # refused on an empty input too
     if d.size == 0:
         return _empty("add_accuracy")
     diam = _thresholds(diameters, d.size, "diameters")
-    return 100.0 * float(np.mean(d < _positive(factor, "factor") * diam))
+    return 100.0 * float(np.mean(d < factor * diam))
 
 
 def rete_accuracy(
