@@ -75,6 +75,32 @@ def test_glob_with_scene_camera_and_bop_csv(tmp_path, tmp_path_factory, capsys):
     assert {r["im_id"] for r in read_bop_results(out / "results.csv")} <= {1}
 
 
+def test_a_run_that_fails_halfway_leaves_the_earlier_outputs_as_they_were(tmp_path, tmp_path_factory, capsys):
+    # --overwrite replaces the earlier outputs only once the new ones are complete: here the second
+    # image is refused (the same BOP id as the first) after the first was predicted.
+    run, scene = tiny.tiny_run(tmp_path_factory), _scene(tmp_path_factory)
+    out = tmp_path / "pred"
+    common = ["predict", "--checkpoint", str(run), "--intrinsics", _K_arg(scene), "--score-threshold", "0.0",
+              "--bop-csv", "--batch-size", "1", "--output", str(out)]
+    with tiny.one_thread():
+        assert main([*common, "--images", str(scene / "rgb" / "000002.png")]) == 0
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert {str(p) for p in before} >= {"predictions/000000_000002.json", "results.csv", "overlays/000000_000002.png"}
+    for folder in ("a", "b"):
+        (tmp_path / folder).mkdir()
+        shutil.copy(scene / "rgb" / "000001.png", tmp_path / folder / "000001.png")
+    with tiny.one_thread():
+        assert main([*common, "--images", str(tmp_path / "*" / "000001.png"), "--overwrite"]) == 1
+    assert "would both be scene 0 image 1 of the BOP results" in capsys.readouterr().err
+    after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert after == before  # nothing replaced, nothing of the failed run left
+    assert [p.name for p in out.iterdir() if p.name.startswith(".")] == []  # its temporary folder is gone
+    with tiny.one_thread():
+        assert main([*common, "--images", str(scene / "rgb" / "000001.png"), "--overwrite"]) == 0
+    assert sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()) == [
+        "overlays/000000_000001.png", "predictions/000000_000001.json", "results.csv"]
+
+
 def test_two_images_of_one_name_or_bop_id_are_refused(tmp_path, tmp_path_factory, capsys):
     run, scene = tiny.tiny_run(tmp_path_factory), _scene(tmp_path_factory)
     for folder in ("a", "b"):
