@@ -73,6 +73,24 @@ def _write_images(folder, n=3):
         cv2.imwrite(str(folder / f"{i:06d}.png"), img)
 
 
+def test_scene_ids_come_from_the_paths_as_given_symlinks_not_resolved(tmp_path, monkeypatch):
+    # A scene folder linked under another name (test/000001 -> /mnt/bop/test/000048) is scene 1
+    # for its images and for its camera file alike; a relative path from inside it has its id too.
+    real = tmp_path / "mnt" / "000048"
+    _write_images(real / "rgb", n=1)
+    (real / "scene_camera.json").write_text(json.dumps({"0": {"cam_K": sum(K, [])}}))
+    (tmp_path / "test").mkdir()
+    (tmp_path / "test" / "000001").symlink_to(real, target_is_directory=True)
+    linked = tmp_path / "test" / "000001"
+    intr = parse_intrinsics(str(linked / "scene_camera.json"))
+    (item,) = iter_images(str(linked / "rgb"))
+    assert (intr.scene_id, item.scene_id) == (1, 1)
+    assert intr.for_image(item).tolist() == K
+    monkeypatch.chdir(real)  # (the working directory is the resolved one: no link name to keep)
+    (item,) = iter_images("rgb")
+    assert (item.scene_id, item.im_id) == (48, 0)
+
+
 def test_iter_images_folder_glob_and_bop_ids(tmp_path):
     _write_images(tmp_path / "000007" / "rgb")
     items = list(iter_images(str(tmp_path / "000007" / "rgb")))

@@ -170,7 +170,7 @@ def _intrinsics_from_json(data: Any, path: str) -> Intrinsics:
                     raise ValueError(f"{path}: entry {k!r} has no 'cam_K' (a BOP scene_camera.json holds one "
                                      f"per image)")
                 per[int(k)] = _as_K(v["cam_K"], f"{path} [{k!r}]['cam_K']")
-            folder = Path(path).resolve().parent.name
+            folder = Path(os.path.abspath(path)).parent.name  # not resolved: as the images' paths are read
             return Intrinsics(per_image=per, source=path, scene_id=int(folder) if folder.isdigit() else None)
         raise ValueError(f"{path}: found no intrinsics: expected a 3x3 list, a 'K' or 'cam_K' entry, fx/fy/cx/cy, or "
                          f"a BOP scene_camera.json; instead got keys {sorted(map(str, data))[:8]}")
@@ -190,7 +190,7 @@ def _read_image(path: str) -> torch.Tensor:
 
 
 def _ids_of(path: str) -> tuple[int | None, int | None]:
-    p = Path(path)
+    p = Path(os.path.abspath(path))  # "rgb/000001.png" from inside a scene folder has its scene id too
     im_id = int(p.stem) if p.stem.isdigit() else None
     scene_id = None
     if p.parent.name in ("rgb", "gray") and p.parent.parent.name.isdigit():
