@@ -110,6 +110,11 @@ def test_bad_estimates(tmp_path):
         write_bop_results(path, [dict(estimates(1)[0], R=np.eye(2))])
     with pytest.raises(ValueError, match=r"results\[0\]\['R'\] must be rotation matrices .*entry 0 is off by 7"):
         write_bop_results(path, [dict(estimates(1)[0], R=2 * np.eye(3))])  # BOP would score it
+    many = estimates(3)
+    many[2] = dict(many[2], R=-np.eye(3))  # a reflection, in the last row: the error names that row
+    with pytest.raises(ValueError, match=r"results\[2\]\['R'\] must be rotation matrices"):
+        write_bop_results(path, many)
+    assert not path.exists()  # nothing written
     with pytest.raises(ValueError, match=r"missing \['obj_id'\]"):
         write_bop_results(path, [{k: v for k, v in estimates(1)[0].items() if k != "obj_id"}])
     with pytest.raises(ValueError, match="scene_id'\\] must be a non-negative integer"):

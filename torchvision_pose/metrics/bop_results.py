@@ -64,6 +64,19 @@ def _fmt(x: float) -> str:
     return repr(float(x))
 
 
+def _check_all_rotations(rotations: list[np.ndarray]) -> None:
+    # One check of every row's R (a results file has tens of thousands); on failure, the rows are
+    # checked one by one so that the error names the first bad one.
+    if not rotations:
+        return
+    try:
+        check_rotations(torch.from_numpy(np.stack(rotations)), "R")
+    except ValueError:
+        for i, R in enumerate(rotations):
+            check_rotations(torch.from_numpy(R)[None], f"results[{i}]['R']")
+        raise
+
+
 def write_bop_results(path: str | os.PathLike, results: Iterable[Mapping[str, Any]]) -> int:
     """Write pose estimates to a BOP results CSV file.
 
@@ -94,6 +107,7 @@ def write_bop_results(path: str | os.PathLike, results: Iterable[Mapping[str, An
     lines = [BOP_RESULTS_HEADER]
     times: dict[tuple[int, int], float] = {}
     depths: list[float] = []
+    rotations: list[np.ndarray] = []
     for i, res in enumerate(results):
         where = f"results[{i}]"
         if not isinstance(res, Mapping):
@@ -108,7 +122,7 @@ def write_bop_results(path: str | os.PathLike, results: Iterable[Mapping[str, An
         if not math.isfinite(score):
             raise ValueError(f"{where}['score'] must be finite, instead got {score}")
         R = _as_array(res["R"], (3, 3), f"{where}['R']")
-        check_rotations(torch.from_numpy(R)[None], f"{where}['R']")  # BOP would score any matrix
+        rotations.append(R)  # checked below, all at once
         t_mm = _as_array(res["t"], (3,), f"{where}['t']") * 1000.0
         depths.append(float(np.linalg.norm(t_mm)))
         run_time = res.get("time", -1.0)
@@ -135,6 +149,7 @@ def write_bop_results(path: str | os.PathLike, results: Iterable[Mapping[str, An
                 ]
             )
         )
+    _check_all_rotations(rotations)  # BOP would score any matrix
     if depths and float(np.median(depths)) > 50_000.0:
         warnings.warn(
             f"the translations put objects {np.median(depths) / 1000:.4g} units away from the camera once "
