@@ -289,7 +289,8 @@ class TestSynthetic:
         label[7:10, 9:14] = (1, 3, 0)
         cv2.imwrite(os.path.join(vdir, "000001-label.png"), label)
         with pytest.raises(ValueError, match=r"000001-label.png: a label/mask image must hold one value per pixel "
-                                             r".*its 3 channels differ"):
+                                             r".*its colour channels differ, e.g. at row 2, column 3: BGR "
+                                             r"\[1, 0, 0\]"):
             YCBVideoDataset(root)[0]
         grey = np.repeat(cv2.imread(os.path.join(vdir, "000002-label.png"), cv2.IMREAD_UNCHANGED)[..., None], 3, -1)
         cv2.imwrite(os.path.join(vdir, "000002-label.png"), grey)  # equal channels: read as one

@@ -312,6 +312,12 @@ class TestDeterminismAndResume:
                                              r"ones given \(obj_ids \[1\]\)"):
             generate_bop_dataset(other, demo_meshes(["can"]), resume=False, **SETTINGS)
         assert sorted(p.name for p in other.iterdir()) == ["models"]
+        info = _json(other / "models" / "models_info.json")
+        info["2"]["diameter"] *= 10  # the same ids, another size: a mesh in cm read as mm, say
+        (other / "models" / "models_info.json").write_text(json.dumps(info))
+        with pytest.raises(ValueError, match=r"describes other objects: obj_id 2 has diameter [0-9.]+ mm there, "
+                                             r"[0-9.]+ mm given"):
+            generate_bop_dataset(other, demo_meshes(), resume=False, **SETTINGS)
 
     def test_depth_beyond_the_png_range_warns_only_where_it_drops_object_pixels(self):
         from torchvision_pose.render.synth import _depth_png_units

@@ -67,10 +67,12 @@ def read_label_image(path: str) -> np.ndarray:
         # colour-coded label image (or a palette PNG, which cv2 expands to colours) does not, and
         # its first channel alone would merge or drop classes.
         colour = img[..., :3]
-        if not (colour == colour[..., :1]).all():
+        differ = (colour != colour[..., :1]).any(axis=-1)
+        if differ.any():
+            row, col = (int(x) for x in np.argwhere(differ)[0])
             raise ValueError(f"{path}: a label/mask image must hold one value per pixel (a single channel, or "
-                             f"equal colour channels), instead its {img.shape[2]} channels differ (colour-coded "
-                             "labels?)")
+                             f"equal colour channels), instead its colour channels differ, e.g. at row {row}, "
+                             f"column {col}: BGR {colour[row, col].tolist()} (colour-coded labels?)")
         img = img[..., 0]
     return img
 

@@ -528,11 +528,17 @@ def _check_models(root: Path, meshes: list[trimesh.Trimesh]) -> None:
     if not info_path.exists():
         return
     old, info = _read_json(info_path), _models_infos(meshes)
-    if set(old) != set(info) or any(abs(old[k].get("diameter", -1) - info[k]["diameter"]) > 1e-3 for k in info):
+    if set(old) != set(info):
         raise ValueError(
             f"{info_path} describes other objects (obj_ids {sorted(map(int, old))}) than the ones "
             f"given (obj_ids {sorted(map(int, info))}); choose another out_dir"
         )
+    for k in sorted(info, key=int):
+        if abs(old[k].get("diameter", -1) - info[k]["diameter"]) > 1e-3:
+            raise ValueError(
+                f"{info_path} describes other objects: obj_id {k} has diameter {old[k].get('diameter')} mm there, "
+                f"{info[k]['diameter']:.6g} mm given (another mesh, or another unit); choose another out_dir"
+            )
 
 
 def _write_models(root: Path, meshes: list[trimesh.Trimesh], *, replace: bool = False) -> None:
@@ -893,6 +899,8 @@ def generate_bop_dataset(
             ignored = ("backend", "format")
             ignored += tuple(k for k in _RECORDED_LATER if k not in old)
             diff = sorted(k for k in set(old) | set(cfg) if k not in ignored and old.get(k) != cfg.get(k))
+            if "objects" in diff:  # other objects: their looks and rest rotations differ as a consequence
+                diff = [k for k in diff if k not in ("appearance", "rest_rotations")]
             if diff:
                 changes = ", ".join(_describe_change(k, old.get(k), cfg.get(k)) for k in diff)
                 raise ValueError(
