@@ -99,7 +99,7 @@ class TestObjectSet:
         symmetries = torch.stack([torch.eye(4, dtype=torch.int64), flip])[None]
         objs = ObjectSet(["a"], torch.rand(1, 32, 3), symmetries=symmetries)
         assert objs.symmetries.dtype == torch.float32 and objs.num_symmetries.tolist() == [2]
-        with pytest.raises(ValueError, match=r"symmetries must hold at least the identity per object \(S >= 1\), "
+        with pytest.raises(ValueError, match=r"symmetries must hold at least one transform \(the identity\) per set, "
                                              r"instead got shape \(1, 0, 4, 4\)"):
             ObjectSet(["a"], torch.rand(1, 32, 3), symmetries=torch.zeros(1, 0, 4, 4),
                       num_symmetries=torch.zeros(1, dtype=torch.long))

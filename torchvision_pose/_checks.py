@@ -171,6 +171,9 @@ def check_symmetry_transforms(T: Tensor, name: str = "symmetries") -> Tensor:
     rotation block a rotation within :data:`ROTATION_ATOL`, its last row ``[0, 0, 0, 1]``), the
     identity among the ``S`` of every set (BOP's ``models_info.json`` lists only the non-trivial
     ones; without the identity a perfect estimate is scored against a flipped pose)."""
+    if T.dim() >= 3 and T.shape[-3] == 0:
+        raise ValueError(f"{name} must hold at least one transform (the identity) per set, instead got shape "
+                         f"{tuple(T.shape)}")
     if T.numel() == 0:
         return T
     Tf = T.float() if T.dtype in (torch.float16, torch.bfloat16) else T

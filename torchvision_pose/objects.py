@@ -307,9 +307,6 @@ class ObjectSet(nn.Module):
                 raise ValueError(f"{field} must have shape {shape}, instead got {tuple(value.shape)}")
         if symmetries.dim() != 4 or symmetries.shape[0] != C or symmetries.shape[2:] != (4, 4):
             raise ValueError(f"symmetries must have shape ({C}, S, 4, 4), instead got {tuple(symmetries.shape)}")
-        if symmetries.shape[1] < 1:
-            raise ValueError(f"symmetries must hold at least the identity per object (S >= 1), instead got "
-                             f"shape {tuple(symmetries.shape)}")
         symmetries = symmetries.detach().to(torch.float32, copy=True)  # integer matrices too, as before
         check_symmetry_transforms(check_finite(symmetries, "symmetries"), "symmetries")
         eye = torch.eye(4, dtype=torch.float64, device=symmetries.device)

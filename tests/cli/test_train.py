@@ -190,6 +190,7 @@ def test_resume_of_a_run_whose_final_evaluation_failed_evaluates_instead_of_repo
     assert summary["step"] == tiny.ITERATIONS and "auc_adds" in summary["metrics"]
     resumed = load_checkpoint(run / "checkpoint.pt")
     assert "evaluation_pending" not in resumed and resumed["metrics"] == summary["metrics"]
+    assert resumed["losses"] == ckpt["losses"] == summary["losses"] and ckpt["losses"]  # kept, not emptied
     assert all(torch.equal(resumed["model"][k], v) for k, v in ckpt["model"].items() if torch.is_tensor(v))
 
 

@@ -178,6 +178,14 @@ class TestDeterminismAndResume:
         # (which a read-only mount refuses; this test runs as any user, so it cannot make one).
         assert all(p.stat().st_mtime_ns == 1 for p in [*copy.rglob("*"), copy])
 
+    def test_a_regeneration_removes_scene_folders_only(self, dataset, tmp_path):
+        root, _ = dataset
+        copy = tmp_path / "ds"
+        shutil.copytree(root, copy)
+        (copy / "train_pbr" / "0_notes.txt").write_text("a user's file beside the scenes")
+        r = generate_bop_dataset(copy, demo_meshes(), resume=False, **{**SETTINGS, "num_images": 1})
+        assert r.num_rendered == 1 and (copy / "train_pbr" / "0_notes.txt").is_file()
+
     def test_a_regeneration_that_cannot_remove_the_old_scenes_stops(self, dataset, tmp_path, monkeypatch):
         # Old images left in place would be taken as finished under the new settings.
         from torchvision_pose.render import synth
@@ -186,12 +194,15 @@ class TestDeterminismAndResume:
         copy = tmp_path / "ds"
         shutil.copytree(root, copy)
 
-        def refused(path, *args, **kwargs):
-            raise PermissionError(13, "Permission denied", str(path))
+        def refused(path, ignore_errors=False, **kwargs):  # as a folder without write permission does
+            if not ignore_errors:
+                raise PermissionError(13, "Permission denied", str(path))
 
         monkeypatch.setattr(synth.shutil, "rmtree", refused)
+        before = _files(copy)
         with pytest.raises(PermissionError, match="Permission denied"):
             generate_bop_dataset(copy, demo_meshes(), resume=False, **{**SETTINGS, "seed": 4})
+        assert _files(copy) == before  # stopped before anything was rendered over the old images
 
     def test_resume_with_fewer_images_than_the_split_holds_is_refused(self, dataset, tmp_path):
         # Asked for fewer images than are there, resuming would keep them all: a training run
@@ -639,10 +650,10 @@ class TestCLI:
         assert "tvpose synth data/demo_bop --demo-objects" in capsys.readouterr().out
 
     def test_errors_are_one_line(self, tmp_path, capsys):
-        with pytest.raises(SystemExit, match="--unit is required"):
-            main(["synth", str(tmp_path / "o"), "--meshes", str(tmp_path), "--num-images", "1"])
+        assert main(["synth", str(tmp_path / "o"), "--meshes", str(tmp_path), "--num-images", "1"]) == 1
+        assert capsys.readouterr().err == ("tvpose synth: error: --unit is required with --meshes (mm for BOP "
+                                           "models, or cm, m)\n")
         (tmp_path / "empty").mkdir()
-        capsys.readouterr()
         assert main(["synth", str(tmp_path / "o"), "--meshes", str(tmp_path / "empty"), "--unit", "mm",
                      "--num-images", "1"]) == 1
         err = capsys.readouterr().err

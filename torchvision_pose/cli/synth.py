@@ -73,9 +73,9 @@ def run(args: argparse.Namespace) -> int:
     from torchvision_pose.render.synth import generate_bop_dataset
 
     if args.meshes is not None and args.unit is None:
-        raise SystemExit("tvpose synth: error: --unit is required with --meshes (mm for BOP models, or cm, m)")
+        return report_error("synth", ValueError("--unit is required with --meshes (mm for BOP models, or cm, m)"))
     if args.demo_objects and args.unit is not None:
-        raise SystemExit("tvpose synth: error: --unit applies to --meshes only (the demo objects are in metres)")
+        return report_error("synth", ValueError("--unit applies to --meshes only (the demo objects are in metres)"))
     fx = args.fx if args.fx is not None else 0.9375 * args.width
     fy = args.fy if args.fy is not None else fx
     cx = args.cx if args.cx is not None else (args.width - 1) / 2

@@ -359,7 +359,8 @@ def predict_to_folder(
         overwrite: replace the outputs of an earlier run in ``out_dir`` (its ``predictions/*.json``,
             ``overlays/*.png`` and ``results.csv``); without it such a folder is refused, since its
             old files would mix with the new ones. The outputs are written into a temporary folder
-            in ``out_dir`` and moved into place at the end: a run that fails halfway changes nothing.
+            in ``out_dir`` and moved into place at the end: a run that fails before then (an image
+            refused or unreadable, an interruption) changes nothing.
     """
     import cv2
 
@@ -454,13 +455,18 @@ def predict_to_folder(
             write_bop_results(stage / "results.csv", rows)
             summary.bop_csv = out / "results.csv"
         summary.seconds_per_image = elapsed / summary.num_images
-        for path in earlier:  # only now: until here an error leaves them as they were
-            path.unlink()
+        # Only now: until here an error leaves the earlier outputs as they were. The new files
+        # replace theirs first, then the earlier files that no new one replaced go.
+        moved = set()
         for path in sorted(stage.rglob("*")):
             if path.is_file():
                 final = out / path.relative_to(stage)
                 final.parent.mkdir(parents=True, exist_ok=True)
                 os.replace(path, final)
+                moved.add(final)
+        for path in earlier:
+            if path not in moved:
+                path.unlink()
         return summary
     finally:
         shutil.rmtree(stage, ignore_errors=True)  # this run's own temporary folder

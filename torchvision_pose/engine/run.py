@@ -378,12 +378,12 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
             log=log, log_every=cfg.log_every, checkpoint_every=cfg.checkpoint_every, on_checkpoint=on_checkpoint,
             eval_every=cfg.eval_every, on_evaluate=on_evaluate, diagnostic_dir=output, progress=cfg.progress,
             metrics=resume.get("metrics") if resume is not None else None,
+            losses=resume.get("losses") if resume is not None else None,
             evaluate_first=bool(resume is not None and resume.get("evaluation_pending")),
         )
     finally:
         log.close()
     if resume is not None and not result.step_times:  # the resumed run was already complete
-        result.losses = dict(resume.get("losses") or {})  # (its metrics: fit's, the checkpoint's or evaluated now)
         if dist.is_main and not checkpoint_path.exists():
             # Resumed into a new folder: the run's checkpoint is there too, as the summary says.
             ckpt_io.save_checkpoint({**resume, "config": recorded.to_dict()}, checkpoint_path)

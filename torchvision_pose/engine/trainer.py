@@ -339,6 +339,7 @@ def fit(
     diagnostic_dir: str | os.PathLike | None = None,
     progress: bool = True,
     metrics: Mapping[str, float] | None = None,
+    losses: Mapping[str, float] | None = None,
     evaluate_first: bool = False,
 ) -> FitResult:
     """Train from ``start_step`` to ``total_steps`` optimizer steps.
@@ -353,7 +354,8 @@ def fit(
     ranks; it writes on rank 0); at a step that also evaluates, once before the evaluation (so that
     a failing one loses no weights; ``result.evaluation_pending`` is then True) and once after it
     (with its metrics). ``metrics``: a resumed run's last evaluation, the result's metrics until
-    the next one (as an uninterrupted run's checkpoints hold it). ``evaluate_first``: the resumed
+    the next one (as an uninterrupted run's checkpoints hold it); ``losses``: its last step's losses,
+    likewise until the next step. ``evaluate_first``: the resumed
     checkpoint was saved before its step's evaluation finished, so that evaluation runs (and the
     checkpoint is saved again) before training goes on, also when no step is left.
 
@@ -365,7 +367,7 @@ def fit(
         raise ValueError(f"total_steps must be >= 1, instead got {total_steps}")
     per_epoch = sampler.batches_per_epoch
     step = start_step
-    result = FitResult(step=step, metrics=dict(metrics or {}))
+    result = FitResult(step=step, losses=dict(losses or {}), metrics=dict(metrics or {}))
     bar = ProgressBar(total_steps, initial=min(step, total_steps), enabled=progress and dist.is_main,
                       echo=dist.is_main)
     global_batch = sampler.batch_size * dist.world_size

@@ -145,8 +145,6 @@ def _check_symmetries(symmetries: object | None, n: int, device: torch.device) -
         raise ValueError(f"symmetries must have shape (S, 4, 4) or (N, S, 4, 4), instead got {tuple(symmetries.shape)}")
     check_floating(symmetries, "symmetries")
     check_finite(symmetries, "symmetries")
-    if symmetries.shape[-3] == 0:
-        raise ValueError("symmetries must hold at least one transform (the identity), instead got S = 0")
     _check_device(symmetries, "symmetries", device)
     return check_symmetry_transforms(symmetries, "symmetries")
 

@@ -924,7 +924,8 @@ def generate_bop_dataset(
         # split does not reach would be left without annotations; an image of another extension,
         # png before jpg, would be read with the new ones).
         for scene_dir in split_dir.glob("[0-9]*"):
-            shutil.rmtree(scene_dir)  # every check passed: a failure to remove must stop the run
+            if scene_dir.is_dir():  # every check passed: a failure to remove must stop the run
+                shutil.rmtree(scene_dir)
     done = _finished(split_dir)  # the images already rendered (none left after resume=False's clean-up)
     if resume:
         held = sum(len(ids) for ids in done.values())
