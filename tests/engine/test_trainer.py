@@ -132,16 +132,17 @@ def test_a_resumed_runs_checkpoints_keep_the_last_evaluation_until_the_next(tmp_
     assert {s: resumed[s] for s in (6, 7, 8)} == {s: full[s] for s in (6, 7, 8)}
 
 
+def _evaluation_fails(step):
+    raise RuntimeError("CUDA out of memory in the evaluation")
+
+
 def test_an_evaluation_that_fails_loses_no_checkpoint(tmp_path):
     # The final step evaluates and saves: the weights are saved before the evaluation runs.
     model, opt, sched, sampler, loader = _setup(total=4)
     saved = []
 
-    def evaluation_fails(step):
-        raise RuntimeError("CUDA out of memory in the evaluation")
-
     with pytest.raises(RuntimeError, match="out of memory in the evaluation"):
-        fit(model, opt, sched, loader, sampler, total_steps=4, eval_every=0, on_evaluate=evaluation_fails,
+        fit(model, opt, sched, loader, sampler, total_steps=4, eval_every=0, on_evaluate=_evaluation_fails,
             checkpoint_every=0, on_checkpoint=lambda step, result: saved.append(step), progress=False)
     assert saved == [4]
 
@@ -152,11 +153,8 @@ def test_a_resume_after_a_failed_evaluation_runs_it_first_also_when_no_step_is_l
     model, opt, sched, sampler, loader = _setup(total=4)
     saved = []
 
-    def evaluation_fails(step):
-        raise RuntimeError("CUDA out of memory in the evaluation")
-
     with pytest.raises(RuntimeError, match="out of memory"):
-        fit(model, opt, sched, loader, sampler, total_steps=4, eval_every=2, on_evaluate=evaluation_fails,
+        fit(model, opt, sched, loader, sampler, total_steps=4, eval_every=2, on_evaluate=_evaluation_fails,
             checkpoint_every=2, metrics={"old": 1.0}, progress=False,
             on_checkpoint=lambda step, result: saved.append((step, result.evaluation_pending, dict(result.metrics))))
     assert saved == [(2, True, {"old": 1.0})]

@@ -402,7 +402,6 @@ class TestOtherInputs:
         r = generate_bop_dataset(tmp_path / "d", demo_meshes(["can"]), **{**kw, "num_images": 3})
         assert (r.num_rendered, r.num_skipped) == (1, 2)
 
-
     def test_a_resume_whose_objects_look_or_rest_otherwise_is_refused(self, tmp_path):
         # The geometry's digest is the same, but the images still to draw would show another
         # texture or stand the object otherwise than the finished ones.
