@@ -362,8 +362,6 @@ def predict_to_folder(
             in ``out_dir`` and moved into place at the end: a run that fails before then (an image
             refused or unreadable, an interruption) changes nothing.
     """
-    import cv2
-
     out = Path(out_dir)
     earlier = [*(out / "predictions").glob("*.json"), *(out / "overlays").glob("*.png"),
                *([out / "results.csv"] if (out / "results.csv").is_file() else [])]
@@ -375,98 +373,116 @@ def predict_to_folder(
     out.mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(prefix=".tvpose-predict-", dir=out))
     try:
-        (stage / "predictions").mkdir()
-        if overlays:
-            (stage / "overlays").mkdir()
-        summary = PredictSummary(out_dir=out)
-        rows: list[dict[str, Any]] = []
-        elapsed = 0.0
-        batch: list[tuple[InputImage, torch.Tensor]] = []
-
-        def flush() -> None:
-            nonlocal elapsed
-            t0 = time.perf_counter()
-            imgs = [item.image.to(device).float().div_(255.0) for item, _ in batch]
-            preds = predict_batch(model, imgs, [K.to(device) for _, K in batch], amp_dtype=amp_dtype)
-            dt = time.perf_counter() - t0
-            elapsed += dt
-            for (item, K), pred in zip(batch, preds):
-                dets = detections_to_json(pred, objects, score_threshold)
-                record = {"image": item.source or item.name, "name": item.name, "width": int(item.image.shape[-1]),
-                          "height": int(item.image.shape[-2]), "intrinsics": K.double().tolist(),
-                          "units": {"t_m2c": "m", "box": "px", "quaternion": "wxyz"}, "detections": dets}
-                if item.im_id is not None:
-                    record["im_id"] = item.im_id
-                if item.scene_id is not None:
-                    record["scene_id"] = item.scene_id
-                (stage / "predictions" / f"{item.name}.json").write_text(json.dumps(record, indent=2) + "\n")
-                summary.json_files.append(out / "predictions" / f"{item.name}.json")
-                summary.num_detections += len(dets)
-                keep = pred["scores"] >= score_threshold
-                kept = {k: v[keep] for k, v in pred.items()}
-                if bop_csv:
-                    from torchvision_pose.metrics import predictions_to_bop_results
-
-                    im_id = item.im_id if item.im_id is not None else summary.num_images
-                    rows.extend(predictions_to_bop_results(
-                        kept, objects, scene_id=item.scene_id if item.scene_id is not None else scene_id, im_id=im_id,
-                        time=dt / len(batch)))
-                if overlays:
-                    from torchvision_pose.visualization import draw_poses
-
-                    drawn = draw_poses(item.image, kept, objects, K, score_threshold=score_threshold)
-                    opath = stage / "overlays" / f"{item.name}.png"
-                    if not cv2.imwrite(str(opath), np.ascontiguousarray(drawn.permute(1, 2, 0).numpy()[:, :, ::-1])):
-                        raise OSError(f"could not write the overlay {opath}")
-                    summary.overlay_files.append(out / "overlays" / opath.name)
-                summary.num_images += 1
-            batch.clear()
-
-        warned: set[tuple[int, int, float, float]] = set()
-        seen_names: dict[str, str] = {}
-        seen_ids: dict[tuple[int, int], str] = {}
-        for item in images:
-            # Two images may not write one JSON file, nor one (scene_id, im_id) of the BOP CSV.
-            where = item.source or item.name
-            if item.name in seen_names:
-                raise ValueError(f"{where} and {seen_names[item.name]} would both write predictions/{item.name}.json: "
-                                 "predict the folders one at a time, into different --output folders")
-            seen_names[item.name] = where
-            if bop_csv:
-                key = (item.scene_id if item.scene_id is not None else scene_id,
-                       item.im_id if item.im_id is not None else summary.num_images + len(batch))
-                if key in seen_ids:
-                    raise ValueError(f"{where} and {seen_ids[key]} would both be scene {key[0]} image {key[1]} of the "
-                                     "BOP results: give the images numeric names that differ, or predict them with "
-                                     "different --scene-id values")
-                seen_ids[key] = where
-            K = intrinsics.for_image(item)
-            _warn_on_principal_point_outside(K, item, warned)
-            batch.append((item, K))
-            if len(batch) == batch_size:
-                flush()
-        if batch:
-            flush()
-        if summary.num_images == 0:
-            raise ValueError("no image to predict on")
-        if bop_csv:
-            from torchvision_pose.metrics import write_bop_results
-
-            write_bop_results(stage / "results.csv", rows)
-            summary.bop_csv = out / "results.csv"
-        summary.seconds_per_image = elapsed / summary.num_images
-        # Only now: until here an error leaves the earlier outputs as they were. The new files
-        # replace theirs first, then the earlier files that no new one replaced go.
-        moved = set()
-        for path in sorted(stage.rglob("*")):
-            if path.is_file():
-                final = out / path.relative_to(stage)
-                final.parent.mkdir(parents=True, exist_ok=True)
-                os.replace(path, final)
-                moved.add(final)
-        for path in earlier:
-            if path not in moved:
-                path.unlink()
+        summary = _predict_into(stage, out, model, objects, images, intrinsics, device=device, batch_size=batch_size,
+                                score_threshold=score_threshold, overlays=overlays, bop_csv=bop_csv,
+                                scene_id=scene_id, amp_dtype=amp_dtype)
+        _move_into_place(stage, out, earlier)
         return summary
     finally:
         shutil.rmtree(stage, ignore_errors=True)  # this run's own temporary folder
+
+
+def _move_into_place(stage: Path, out: Path, earlier: list[Path]) -> None:
+    """Move the finished outputs from ``stage`` into ``out``: first the new files over theirs, then
+    the earlier files that no new one replaced go (until now an error left them as they were)."""
+    moved = set()
+    for path in sorted(stage.rglob("*")):
+        if path.is_file():
+            final = out / path.relative_to(stage)
+            final.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(path, final)
+            moved.add(final)
+    for path in earlier:
+        if path not in moved:
+            path.unlink()
+
+
+def _predict_into(stage: Path, out: Path, model: nn.Module, objects: ObjectSet,
+                  images: Iterator[InputImage] | Sequence[InputImage], intrinsics: Intrinsics, *,
+                  device: torch.device, batch_size: int, score_threshold: float, overlays: bool, bop_csv: bool,
+                  scene_id: int, amp_dtype: torch.dtype | None) -> PredictSummary:
+    """:func:`predict_to_folder`'s work, its files written under ``stage`` (the summary names them
+    where they will be, under ``out``)."""
+    import cv2
+
+    (stage / "predictions").mkdir()
+    if overlays:
+        (stage / "overlays").mkdir()
+    summary = PredictSummary(out_dir=out)
+    rows: list[dict[str, Any]] = []
+    elapsed = 0.0
+    batch: list[tuple[InputImage, torch.Tensor]] = []
+
+    def flush() -> None:
+        nonlocal elapsed
+        t0 = time.perf_counter()
+        imgs = [item.image.to(device).float().div_(255.0) for item, _ in batch]
+        preds = predict_batch(model, imgs, [K.to(device) for _, K in batch], amp_dtype=amp_dtype)
+        dt = time.perf_counter() - t0
+        elapsed += dt
+        for (item, K), pred in zip(batch, preds):
+            dets = detections_to_json(pred, objects, score_threshold)
+            record = {"image": item.source or item.name, "name": item.name, "width": int(item.image.shape[-1]),
+                      "height": int(item.image.shape[-2]), "intrinsics": K.double().tolist(),
+                      "units": {"t_m2c": "m", "box": "px", "quaternion": "wxyz"}, "detections": dets}
+            if item.im_id is not None:
+                record["im_id"] = item.im_id
+            if item.scene_id is not None:
+                record["scene_id"] = item.scene_id
+            (stage / "predictions" / f"{item.name}.json").write_text(json.dumps(record, indent=2) + "\n")
+            summary.json_files.append(out / "predictions" / f"{item.name}.json")
+            summary.num_detections += len(dets)
+            keep = pred["scores"] >= score_threshold
+            kept = {k: v[keep] for k, v in pred.items()}
+            if bop_csv:
+                from torchvision_pose.metrics import predictions_to_bop_results
+
+                im_id = item.im_id if item.im_id is not None else summary.num_images
+                rows.extend(predictions_to_bop_results(
+                    kept, objects, scene_id=item.scene_id if item.scene_id is not None else scene_id, im_id=im_id,
+                    time=dt / len(batch)))
+            if overlays:
+                from torchvision_pose.visualization import draw_poses
+
+                drawn = draw_poses(item.image, kept, objects, K, score_threshold=score_threshold)
+                opath = stage / "overlays" / f"{item.name}.png"
+                if not cv2.imwrite(str(opath), np.ascontiguousarray(drawn.permute(1, 2, 0).numpy()[:, :, ::-1])):
+                    raise OSError(f"could not write the overlay {opath}")
+                summary.overlay_files.append(out / "overlays" / opath.name)
+            summary.num_images += 1
+        batch.clear()
+
+    warned: set[tuple[int, int, float, float]] = set()
+    seen_names: dict[str, str] = {}
+    seen_ids: dict[tuple[int, int], str] = {}
+    for item in images:
+        # Two images may not write one JSON file, nor one (scene_id, im_id) of the BOP CSV.
+        where = item.source or item.name
+        if item.name in seen_names:
+            raise ValueError(f"{where} and {seen_names[item.name]} would both write predictions/{item.name}.json: "
+                             "predict the folders one at a time, into different --output folders")
+        seen_names[item.name] = where
+        if bop_csv:
+            key = (item.scene_id if item.scene_id is not None else scene_id,
+                   item.im_id if item.im_id is not None else summary.num_images + len(batch))
+            if key in seen_ids:
+                raise ValueError(f"{where} and {seen_ids[key]} would both be scene {key[0]} image {key[1]} of the "
+                                 "BOP results: give the images numeric names that differ, or predict them with "
+                                 "different --scene-id values")
+            seen_ids[key] = where
+        K = intrinsics.for_image(item)
+        _warn_on_principal_point_outside(K, item, warned)
+        batch.append((item, K))
+        if len(batch) == batch_size:
+            flush()
+    if batch:
+        flush()
+    if summary.num_images == 0:
+        raise ValueError("no image to predict on")
+    if bop_csv:
+        from torchvision_pose.metrics import write_bop_results
+
+        write_bop_results(stage / "results.csv", rows)
+        summary.bop_csv = out / "results.csv"
+    summary.seconds_per_image = elapsed / summary.num_images
+    return summary
