@@ -522,12 +522,13 @@ def _models_infos(meshes: list[trimesh.Trimesh]) -> dict[str, dict]:
     return {str(int(m.metadata["obj_id"])): _models_info(scale_mesh(m, 1000.0)) for m in meshes}
 
 
-def _check_models(root: Path, meshes: list[trimesh.Trimesh]) -> None:
-    """Refuse an ``out_dir`` whose ``models/`` describes other objects (its ids or diameters)."""
+def _check_models(root: Path, info: dict[str, dict]) -> None:
+    """Refuse an ``out_dir`` whose ``models/`` describes other objects (its ids or diameters) than
+    ``info`` (:func:`_models_infos`)."""
     info_path = root / "models" / "models_info.json"
     if not info_path.exists():
         return
-    old, info = _read_json(info_path), _models_infos(meshes)
+    old = _read_json(info_path)
     if set(old) != set(info):
         raise ValueError(
             f"{info_path} describes other objects (obj_ids {sorted(map(int, old))}) than the ones "
@@ -541,10 +542,10 @@ def _check_models(root: Path, meshes: list[trimesh.Trimesh]) -> None:
             )
 
 
-def _write_models(root: Path, meshes: list[trimesh.Trimesh], *, replace: bool = False) -> None:
-    """Write ``models/``; ``replace``: remove the model files of objects no longer in the set."""
+def _write_models(root: Path, meshes: list[trimesh.Trimesh], info: dict[str, dict], *, replace: bool = False) -> None:
+    """Write ``models/`` (``info``: the meshes' :func:`_models_infos`); ``replace``: remove the model
+    files of objects no longer in the set."""
     models = root / "models"
-    info = _models_infos(meshes)
     info_path = models / "models_info.json"
     models.mkdir(parents=True, exist_ok=True)
     if replace:
@@ -916,8 +917,9 @@ def generate_bop_dataset(
     # Regenerating this split may replace models/ (the other splits were just checked to share its
     # objects); otherwise models/ must describe these objects already.
     replace_models = not resume and manifest_path.exists()
+    models_info = _models_infos(meshes)  # checked here, written below
     if not replace_models:
-        _check_models(root, meshes)
+        _check_models(root, models_info)
     if not resume:
         _check_writable(root)  # before removing anything
         # Every check passed: nothing was removed before. Whole scene folders go (a scene the new
@@ -956,12 +958,13 @@ def generate_bop_dataset(
         # its data so; a dataset on a read-only mount is used as it is).
         return SynthResult(root=root, split_dir=split_dir, num_images=num_images, num_rendered=0,
                            num_skipped=num_images, backend=backend, objects=object_set)
-    _check_writable(root)
+    if resume:
+        _check_writable(root)  # (resume=False checked it before removing the old scenes)
 
     render_meshes = [RenderMesh.from_trimesh(m) for m in meshes]
     obj_ids = [int(m.metadata["obj_id"]) for m in meshes]
 
-    _write_models(root, meshes, replace=replace_models)
+    _write_models(root, meshes, models_info, replace=replace_models)
     _write_json(root / "camera.json", {
         "cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": float(depth_scale),
         "fx": float(K[0, 0]), "fy": float(K[1, 1]), "height": int(height), "width": int(width),
