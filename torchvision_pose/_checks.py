@@ -6,8 +6,10 @@ fails early with a message a user can act on, never deep inside a kernel.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -15,6 +17,18 @@ from torch import Tensor
 # text files (BOP JSON, YCB-Video .mat) are often stored with 6-8 significant digits, so the check
 # must accept about 1e-5 of drift in float32 while rejecting anything that is not a rotation.
 ROTATION_ATOL = 1e-3
+
+
+def is_real_number(value: object) -> bool:
+    """A Python or numpy integer or float, not a ``bool`` (``True`` is no length of 1)."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+
+
+def check_positive(value: object, name: str) -> float:
+    """A finite number > 0 (a threshold, a limit), as a ``float``."""
+    if not is_real_number(value) or not 0 < value < math.inf:  # type: ignore[operator]
+        raise ValueError(f"{name} must be a finite number > 0, instead got {value!r}")
+    return float(value)  # type: ignore[arg-type]
 
 
 def check_tensor(value: object, name: str) -> Tensor:

@@ -31,6 +31,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchvision_pose._checks import check_positive
+
 __all__ = [
     "BOP_MSSD_THRESHOLDS",
     "BOP_MSPD_THRESHOLDS",
@@ -101,15 +103,6 @@ def _thresholds(value: Any, n: int, name: str) -> np.ndarray:
     return a
 
 
-def _positive(value: Any, name: str) -> float:
-    """A finite number > 0 (``True`` is no threshold of 1 m)."""
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not (
-        0 < value < math.inf
-    ):
-        raise ValueError(f"{name} must be a finite number > 0, instead got {value!r}")
-    return float(value)
-
-
 def _empty(what: str) -> float:
     warnings.warn(f"{what} of an empty set of instances is undefined: returning nan", RuntimeWarning, stacklevel=3)
     return math.nan
@@ -156,7 +149,7 @@ def ycbv_auc(errors: Tensor | np.ndarray | Sequence[float], *, max_threshold: fl
         50.0
     """
     d = _as_errors(errors)
-    max_threshold = _positive(max_threshold, "max_threshold")
+    max_threshold = check_positive(max_threshold, "max_threshold")
     n = d.size
     if n == 0:
         return _empty("ycbv_auc")
@@ -243,7 +236,7 @@ def add_accuracy(
         50.0
     """
     d = _as_errors(errors)
-    factor = _positive(factor, "factor")  # refused on an empty input too
+    factor = check_positive(factor, "factor")  # refused on an empty input too
     if d.size == 0:
         return _empty("add_accuracy")
     diam = _thresholds(diameters, d.size, "diameters")
@@ -274,7 +267,8 @@ def rete_accuracy(
         raise ValueError(
             f"rotation_errors and translation_errors must have the same shape, instead got {r.shape} and {t.shape}"
         )
-    max_degrees, max_translation = _positive(max_degrees, "max_degrees"), _positive(max_translation, "max_translation")
+    max_degrees = check_positive(max_degrees, "max_degrees")
+    max_translation = check_positive(max_translation, "max_translation")
     if r.size == 0:
         return _empty("rete_accuracy")
     return 100.0 * float(np.mean((r < max_degrees) & (t < max_translation)))
@@ -288,7 +282,7 @@ def projection_accuracy(errors: Tensor | np.ndarray | Sequence[float], *, max_pi
         50.0
     """
     d = _as_errors(errors)
-    max_pixels = _positive(max_pixels, "max_pixels")
+    max_pixels = check_positive(max_pixels, "max_pixels")
     if d.size == 0:
         return _empty("projection_accuracy")
     return 100.0 * float(np.mean(d < max_pixels))

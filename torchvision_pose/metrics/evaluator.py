@@ -25,6 +25,7 @@ from torchvision_pose._checks import (
     check_finite,
     check_floating,
     check_intrinsics,
+    check_positive,
     check_rotations,
     check_shape,
     check_tensor,
@@ -170,8 +171,8 @@ class PoseEvaluator:
             raise ValueError(f"matching must be one of {_MATCHINGS}, instead got {matching!r}")
         if not (isinstance(image_width, int) and image_width > 0):
             raise ValueError(f"image_width must be a positive integer, instead got {image_width!r}")
-        _auc._positive(auc_max_threshold, "auc_max_threshold")
-        _auc._positive(vsd_delta, "vsd_delta")
+        check_positive(auc_max_threshold, "auc_max_threshold")
+        check_positive(vsd_delta, "vsd_delta")
         if adds_method not in _pe._ADDS_METHODS:
             raise ValueError(f"adds_method must be one of {_pe._ADDS_METHODS}, instead got {adds_method!r}")
         if render_depth is not None and not callable(render_depth):

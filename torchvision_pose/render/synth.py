@@ -54,6 +54,7 @@ import cv2
 import numpy as np
 import trimesh
 
+from torchvision_pose._checks import is_real_number
 from torchvision_pose._files import atomic_write_text
 from torchvision_pose.render.backends import BACKENDS, RenderMesh, _material_image, _mesh_texture, create_renderer
 from torchvision_pose.render.backgrounds import ImageFolder
@@ -162,10 +163,6 @@ def _draw_scene(cfg: dict, scene_objects: list[SceneObject], K: np.ndarray, back
         rng, scene_objects, K, cfg["width"], cfg["height"], num_objects=int(rng.integers(lo, hi + 1)),
         backgrounds=backgrounds, **cfg["sampler_options"],
     )
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
 
 
 def _check_sampler_options(sampler: str, options: dict[str, Any]) -> None:
@@ -835,10 +832,10 @@ def generate_bop_dataset(
         raise ValueError(f"image_format must be 'png' or 'jpg', instead got {image_format!r}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be an integer >= 0 (numpy's SeedSequence takes no other), instead got {seed!r}")
-    if not _is_number(visib_delta) or not 0 < visib_delta <= 0.1:
+    if not is_real_number(visib_delta) or not 0 < visib_delta <= 0.1:
         raise ValueError(f"visib_delta must be in (0, 0.1] metres (BOP's tolerance of 15 mm is 0.015), "
                          f"instead got {visib_delta!r}")
-    if not _is_number(depth_scale) or not (0 < depth_scale and math.isfinite(depth_scale)):
+    if not is_real_number(depth_scale) or not (0 < depth_scale and math.isfinite(depth_scale)):
         raise ValueError(f"depth_scale must be a finite number > 0 (millimetres per unit of the depth PNGs), "
                          f"instead got {depth_scale!r}")
     if depth_scale > 500 * visib_delta:
