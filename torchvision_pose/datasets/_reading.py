@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Sequence
+import warnings
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import cv2
@@ -116,3 +117,39 @@ def bgr_to_tensor(img: np.ndarray) -> Tensor:
     """``(H, W, 3)`` uint8 BGR -> ``(3, H, W)`` float32 RGB in ``[0, 1]``, contiguous."""
     rgb = np.ascontiguousarray(img[..., ::-1].transpose(2, 0, 1))
     return torch.from_numpy(rgb).to(torch.float32).div_(255.0)
+
+
+Sample = tuple[Tensor, dict[str, Any]]
+
+
+def load_sample(dataset: str, index: int, count: int, load: Callable[[int], Sample], *, skip_invalid: bool,
+                bad: set[int], report: Any, transforms: Callable[[Tensor, dict[str, Any]], Sample] | None) -> Sample:
+    """Item ``index`` of ``count``: ``load(i)`` reads item ``i`` from its files, then ``transforms``
+    run on it.
+
+    With ``skip_invalid``, an item whose files fail (``FileNotFoundError``, ``ValueError``) is
+    added to ``bad``, reported (``report.add_invalid``), warned about and replaced by the next
+    loadable one, so that a long training run survives a few corrupt files. Only file errors are
+    skipped: an error of ``transforms`` is the transform's, raised as it is (a random transform
+    failing now and then must not ban its item for the rest of training).
+    """
+    if not skip_invalid:
+        image, target = load(index)
+    else:
+        for step in range(count):
+            i = (index + step) % count
+            if i in bad:
+                continue
+            try:
+                image, target = load(i)
+                break
+            except (FileNotFoundError, ValueError) as e:
+                bad.add(i)
+                report.add_invalid("unreadable sample", str(e))
+                warnings.warn(f"{dataset}: skipping item {i} ({e}); loading the next item instead", RuntimeWarning,
+                              stacklevel=3)
+        else:
+            raise RuntimeError(f"{dataset}: every one of the {count} items failed to load; see .report")
+    if transforms is not None:
+        image, target = transforms(image, target)
+    return image, target

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 import os
-import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -23,7 +22,15 @@ from torch import Tensor
 from .._checks import ROTATION_ATOL, check_intrinsics
 from ..objects import ObjectSet
 from ._boxes import bop_bbox_to_xyxy
-from ._reading import bgr_to_tensor, list_images, read_color, read_depth, read_json, read_label_image
+from ._reading import (
+    bgr_to_tensor,
+    list_images,
+    load_sample,
+    read_color,
+    read_depth,
+    read_json,
+    read_label_image,
+)
 from ._report import DatasetReport
 
 __all__ = ["BOPDataset"]
@@ -551,30 +558,9 @@ class BOPDataset(torch.utils.data.Dataset):
         if not -n <= index < n:
             raise IndexError(f"index {index} is out of range for a dataset of {n} images")
         index %= n
-        return self._transformed(*self._read(index))
-
-    def _read(self, index: int) -> tuple[Tensor, dict[str, Any]]:
-        """The sample as the files give it; with ``skip_invalid``, the next readable one. Only file
-        errors are skipped: an error of ``transforms`` is the transform's, raised as it is (a
-        random transform failing now and then must not ban its images for the rest of training)."""
-        n = len(self._frames)
-        if not self.skip_invalid:
-            return self._load(self._frames[index])
-        # A sample found broken while decoding is reported and replaced by the next loadable one,
-        # so that a long training run survives a few corrupt files.
-        for step in range(n):
-            i = (index + step) % n
-            if i in self._bad:
-                continue
-            frame = self._frames[i]
-            try:
-                return self._load(frame)
-            except (FileNotFoundError, ValueError) as e:
-                self._bad.add(i)
-                self.report.add_invalid("unreadable sample", str(e))
-                warnings.warn(f"BOPDataset: skipping item {i} ({e}); loading the next item instead",
-                              RuntimeWarning, stacklevel=3)
-        raise RuntimeError(f"BOPDataset: every one of the {n} items failed to load; see .report")
+        return load_sample("BOPDataset", index, n, lambda i: self._load(self._frames[i]),
+                           skip_invalid=self.skip_invalid, bad=self._bad, report=self.report,
+                           transforms=self.transforms)
 
     def _load(self, f: _Frame) -> tuple[Tensor, dict[str, Any]]:
         bgr = read_color(f.rgb_path)
@@ -617,11 +603,6 @@ class BOPDataset(torch.utils.data.Dataset):
                     )
                 masks[i] = torch.from_numpy(m > 0)
             target["masks"] = masks
-        return image, target
-
-    def _transformed(self, image: Tensor, target: dict[str, Any]) -> tuple[Tensor, dict[str, Any]]:
-        if self.transforms is not None:
-            image, target = self.transforms(image, target)
         return image, target
 
     def __repr__(self) -> str:

@@ -14,7 +14,6 @@ detection label (object ``c - 1`` of the :class:`ObjectSet`, ``docs/conventions.
 from __future__ import annotations
 
 import os
-import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -25,7 +24,7 @@ from torch import Tensor
 from .._checks import ROTATION_ATOL, check_intrinsics
 from ..objects import ObjectSet
 from ._boxes import mask_to_box
-from ._reading import bgr_to_tensor, read_color, read_depth, read_label_image, read_mat
+from ._reading import bgr_to_tensor, load_sample, read_color, read_depth, read_label_image, read_mat
 from ._report import DatasetReport
 
 __all__ = ["YCBV_SYMMETRIC_OBJECTS", "YCBVideoDataset", "ycbv_objects"]
@@ -324,27 +323,9 @@ class YCBVideoDataset(torch.utils.data.Dataset):
         if not -n <= index < n:
             raise IndexError(f"index {index} is out of range for a dataset of {n} frames")
         index %= n
-        return self._transformed(*self._read(index))
-
-    def _read(self, index: int) -> tuple[Tensor, dict[str, Any]]:
-        """The sample as the files give it; with ``skip_invalid``, the next readable one. Only file
-        errors are skipped: an error of ``transforms`` is the transform's, raised as it is (a
-        random transform failing now and then must not ban its frames for the rest of training)."""
-        n = len(self._frames)
-        if not self.skip_invalid:
-            return self._load(*self._frames[index])
-        for step in range(n):
-            i = (index + step) % n
-            if i in self._bad:
-                continue
-            try:
-                return self._load(*self._frames[i])
-            except (FileNotFoundError, ValueError) as e:
-                self._bad.add(i)
-                self.report.add_invalid("unreadable sample", str(e))
-                warnings.warn(f"YCBVideoDataset: skipping item {i} ({e}); loading the next item instead",
-                              RuntimeWarning, stacklevel=3)
-        raise RuntimeError(f"YCBVideoDataset: every one of the {n} items failed to load; see .report")
+        return load_sample("YCBVideoDataset", index, n, lambda i: self._load(*self._frames[i]),
+                           skip_invalid=self.skip_invalid, bad=self._bad, report=self.report,
+                           transforms=self.transforms)
 
     def _read_meta(self, path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float | None]:
         # (cls (n,), R_m2c (n, 3, 3), t_m2c (n, 3) metres, K (3, 3), factor_depth or None)
@@ -462,11 +443,6 @@ class YCBVideoDataset(torch.utils.data.Dataset):
                 (label[None] == cls_k[:, None, None]).astype(np.uint8)
             ).reshape(len(cls_k), H, W)
         image = bgr_to_tensor(bgr)
-        return image, target
-
-    def _transformed(self, image: Tensor, target: dict[str, Any]) -> tuple[Tensor, dict[str, Any]]:
-        if self.transforms is not None:
-            image, target = self.transforms(image, target)
         return image, target
 
     def __repr__(self) -> str:
