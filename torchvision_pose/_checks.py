@@ -156,26 +156,38 @@ def check_boxes(boxes: object, name: str = "boxes") -> Tensor:
     return boxes
 
 
+def _rotation_error(R: Tensor) -> Tensor:
+    """``max(|R^T R - I|, |det R - 1|)`` per matrix of ``(..., 3, 3)`` ``R``, shape ``(...)``."""
+    # Half precision is too coarse for the check; float32 is enough whatever the input's dtype.
+    Rf = R.float() if R.dtype in (torch.float16, torch.bfloat16) else R
+    eye = torch.eye(3, dtype=Rf.dtype, device=R.device)
+    ortho_err = (Rf.transpose(-1, -2) @ Rf - eye).abs().amax(dim=(-1, -2))
+    # Closed-form 3x3 determinant (row0 x row1 . row2): torch.linalg.det dispatches to LAPACK
+    # and costs ~15 ms per call on a busy CPU, this is ~600x cheaper.
+    det = (torch.linalg.cross(Rf[..., 0, :], Rf[..., 1, :], dim=-1) * Rf[..., 2, :]).sum(-1)
+    return torch.maximum(ortho_err, (det - 1).abs())
+
+
+def _first_bad(err: Tensor, atol: float) -> tuple[int, ...] | None:
+    """The index of the largest error above ``atol``, or ``None`` when there is none."""
+    if not bool((err > atol).any()):
+        return None
+    flat = int(torch.argmax(err))
+    return tuple(int(i) for i in np.unravel_index(flat, tuple(err.shape)))
+
+
 def check_rotations(R: object, name: str = "rotations", atol: float = ROTATION_ATOL) -> Tensor:
     """Check ``(N, 3, 3)`` rotation matrices: ``R^T R = I`` and ``det R = +1`` within ``atol``."""
     R = check_shape(R, ("N", 3, 3), name)
     check_floating(R, name)
     check_finite(R, name)
     if R.numel():
-        # Half precision is too coarse for the check; float32 is enough whatever the input's dtype.
-        Rf = R.float() if R.dtype in (torch.float16, torch.bfloat16) else R
-        eye = torch.eye(3, dtype=Rf.dtype, device=R.device)
-        ortho_err = (Rf.transpose(-1, -2) @ Rf - eye).abs().amax(dim=(-1, -2))
-        # Closed-form 3x3 determinant (row0 x row1 . row2): torch.linalg.det dispatches to LAPACK
-        # and costs ~15 ms per call on a busy CPU, this is ~600x cheaper.
-        det = (torch.linalg.cross(Rf[..., 0, :], Rf[..., 1, :], dim=-1) * Rf[..., 2, :]).sum(-1)
-        det_err = (det - 1).abs()
-        err = torch.maximum(ortho_err, det_err)
-        if bool((err > atol).any()):
-            i = int(torch.argmax(err))
+        err = _rotation_error(R)
+        bad = _first_bad(err, atol)
+        if bad is not None:
             raise ValueError(
                 f"{name} must be rotation matrices (R^T R = I, det R = 1, tolerance {atol}), "
-                f"instead entry {i} is off by {err[i].item():.3g}"
+                f"instead entry {bad[0]} is off by {err[bad].item():.3g}"
             )
     return R
 
@@ -191,8 +203,14 @@ def check_symmetry_transforms(T: Tensor, name: str = "symmetries") -> Tensor:
     if T.numel() == 0:
         return T
     Tf = T.float() if T.dtype in (torch.float16, torch.bfloat16) else T
-    R = Tf[..., :3, :3].reshape(-1, 3, 3)
-    check_rotations(R, f"the rotation blocks of {name}")
+    check_floating(T, name)
+    check_finite(T, name)
+    err = _rotation_error(Tf[..., :3, :3])
+    bad = _first_bad(err, ROTATION_ATOL)
+    if bad is not None:
+        raise ValueError(f"the rotation blocks of {name} must be rotation matrices (R^T R = I, det R = 1, tolerance "
+                         f"{ROTATION_ATOL}), instead {name}[{', '.join(map(str, bad))}] is off by "
+                         f"{err[bad].item():.3g}")
     last = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=Tf.dtype, device=T.device)
     bad = (Tf[..., 3, :] - last).abs().amax(dim=-1) > 1e-6
     if bool(bad.any()):

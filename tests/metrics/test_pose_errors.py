@@ -329,9 +329,14 @@ class TestRotationError:
             rotation_error(Re, Rg, torch.stack([torch.stack([torch.eye(4, dtype=torch.float64), flip]),
                                                 torch.stack([flip, flip])]))
         zeros = torch.stack([torch.eye(4, dtype=torch.float64), torch.zeros(4, 4, dtype=torch.float64)])
-        with pytest.raises(ValueError, match=r"the rotation blocks of symmetries must be rotation matrices .*entry 1"):
+        with pytest.raises(ValueError, match=r"the rotation blocks of symmetries must be rotation matrices .*instead "
+                                             r"symmetries\[1\] is off by 1$"):
             mssd(Re, torch.zeros(2, 3, dtype=torch.float64), Rg, torch.zeros(2, 3, dtype=torch.float64),
                  object_points(), zeros)
+        # Per-instance sets (N, S, 4, 4) are named by instance and transform, not by a flat index.
+        sets = torch.stack([torch.stack([torch.eye(4, dtype=torch.float64), flip]), zeros])
+        with pytest.raises(ValueError, match=r"instead symmetries\[1, 1\] is off by 1$"):
+            rotation_error(Re, Rg, sets)
         bad_row = torch.stack([torch.eye(4, dtype=torch.float64), flip.clone()])
         bad_row[1, 3, 0] = 0.5
         with pytest.raises(ValueError, match=r"last row \[0, 0, 0, 1\], instead symmetries\[1\] has "
