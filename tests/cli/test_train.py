@@ -184,8 +184,12 @@ def test_resume_of_a_run_whose_final_evaluation_failed_evaluates_instead_of_repo
     ckpt = load_checkpoint(run / "checkpoint.pt")
     assert "evaluation_pending" not in ckpt and ckpt["metrics"]  # a finished run's: evaluated
     ckpt_mod.save_checkpoint({**ckpt, "metrics": {}, "evaluation_pending": True}, run / "checkpoint.pt")
+    final_rows = [r for r in read_metrics_csv(run / "metrics.csv") if r["step"] == tiny.ITERATIONS]
+    assert any(r["tag"].startswith("val/") for r in final_rows)  # logged before the (lost) second save
     with tiny.one_thread():
         assert main(["train", "--resume", str(run / "checkpoint.pt")]) == 0
+    rows = [r for r in read_metrics_csv(run / "metrics.csv") if r["step"] == tiny.ITERATIONS]
+    assert sorted(r["tag"] for r in rows) == sorted(r["tag"] for r in final_rows)  # once each, not twice
     summary = json.loads((run / "summary.json").read_text())
     assert summary["step"] == tiny.ITERATIONS and "auc_adds" in summary["metrics"]
     resumed = load_checkpoint(run / "checkpoint.pt")

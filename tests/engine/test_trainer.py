@@ -257,6 +257,33 @@ def test_log_csv_clip_and_bf16_autocast(tmp_path):
     assert {r["step"] for r in read_metrics_csv(tmp_path / "metrics.csv")} == {2}
 
 
+def test_a_resume_that_reruns_the_start_steps_evaluation_drops_only_its_rows(tmp_path):
+    # The checkpoint at step 4 was saved before its evaluation, whose rows may be logged already
+    # (the checkpoint after it failed): the resumed run evaluates again, and each tag keeps one value.
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    log = RunLog(tmp_path, tensorboard=True)
+    for step in (2, 4):
+        log.scalars(step, {"loss": 1.0 / step}, prefix="train/")
+        log.scalars(step, {"auc": 10.0 * step}, prefix="val/")
+    log.close()
+    log = RunLog(tmp_path, start_step=4, rerun_prefix="val/", tensorboard=True)
+    assert read_metrics_csv(tmp_path / "metrics.csv") == [
+        {"step": 2, "tag": "train/loss", "value": 0.5}, {"step": 2, "tag": "val/auc", "value": 20.0},
+        {"step": 4, "tag": "train/loss", "value": 0.25}]
+    log.scalars(4, {"auc": 41.0}, prefix="val/")
+    log.close()
+    assert read_metrics_csv(tmp_path / "metrics.csv")[-1] == {"step": 4, "tag": "val/auc", "value": 41.0}
+    events = EventAccumulator(str(tmp_path / "tensorboard"))
+    events.Reload()
+    assert [(e.step, e.value) for e in events.Scalars("val/auc")] == [(2, 20.0), (4, 41.0)]
+    assert [(e.step, e.value) for e in events.Scalars("train/loss")] == [(2, 0.5), (4, 0.25)]
+    # Without a rerun the start step's evaluation stays (a checkpoint saved after it).
+    RunLog(tmp_path, start_step=4, tensorboard=False).close()
+    assert [r["tag"] for r in read_metrics_csv(tmp_path / "metrics.csv") if r["step"] == 4] == ["train/loss",
+                                                                                               "val/auc"]
+
+
 def test_a_torn_last_row_of_the_log_is_dropped_on_resume(tmp_path):
     # A crash (power loss, full disk) in the middle of a row leaves "3,train/loss_po": the resumed
     # run drops it with a warning instead of failing on it; reading the file names the line.

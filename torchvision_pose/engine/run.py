@@ -340,7 +340,9 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
     loader = build_train_loader(train_set, sampler, workers=0 if cfg.feature_cache else cfg.workers,  # type: ignore[arg-type]
                                 pin_memory=dist.device.type == "cuda")
     eval_model = model if cfg.feature_cache else ddp_model
-    log = RunLog(output, enabled=dist.is_main, start_step=start_step)
+    evaluation_pending = bool(resume is not None and resume.get("evaluation_pending"))
+    log = RunLog(output, enabled=dist.is_main, start_step=start_step,
+                 rerun_prefix="val/" if evaluation_pending else None)
     if start_step == 0:
         log.text("config", "```\n" + config_to_yaml(recorded) + "```")
     checkpoint_path = output / CHECKPOINT_NAME
@@ -379,7 +381,7 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
             eval_every=cfg.eval_every, on_evaluate=on_evaluate, diagnostic_dir=output, progress=cfg.progress,
             metrics=resume.get("metrics") if resume is not None else None,
             losses=resume.get("losses") if resume is not None else None,
-            evaluate_first=bool(resume is not None and resume.get("evaluation_pending")),
+            evaluate_first=evaluation_pending,
         )
     finally:
         log.close()

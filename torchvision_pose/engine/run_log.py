@@ -1,8 +1,9 @@
 """The records of a run: a CSV of losses and metrics, TensorBoard event files, the progress bar.
 
 Only rank 0 writes (a :class:`RunLog` created with ``enabled=False`` does nothing). A resumed run
-first drops the rows past its checkpoint's step, so the CSV and TensorBoard (``purge_step``) hold
-one value per step and tag, as an uninterrupted run would.
+first drops the rows past its checkpoint's step (and those of an evaluation at that step that it
+runs again), so the CSV and TensorBoard (``purge_step``) hold one value per step and tag, as an
+uninterrupted run would.
 """
 
 from __future__ import annotations
@@ -32,12 +33,16 @@ class RunLog:
         folder: the run folder.
         enabled: ``False`` on ranks other than 0.
         start_step: rows with a larger step are dropped (a resumed run's checkpoint step).
+        rerun_prefix: the tags (e.g. ``"val/"``) of an evaluation at ``start_step`` that the resumed
+            run does again (its checkpoint was saved before the evaluation was, see
+            :func:`~torchvision_pose.engine.trainer.fit`): their rows at ``start_step`` are dropped
+            too, so the evaluation's values are not recorded twice.
         tensorboard: write event files (needs the ``tensorboard`` package; skipped with a warning
             when it is missing).
     """
 
     def __init__(self, folder: str | os.PathLike, *, enabled: bool = True, start_step: int = 0,
-                 tensorboard: bool = True) -> None:
+                 rerun_prefix: str | None = None, tensorboard: bool = True) -> None:
         self.folder = Path(folder)
         self.enabled = enabled
         self.csv_path = self.folder / "metrics.csv"
@@ -51,7 +56,8 @@ class RunLog:
             # A crash mid-write can leave a torn last row; it is dropped (with a warning), like every
             # row logged after the checkpoint the run resumes from.
             rows, torn = _read_rows(self.csv_path, skip_malformed=True)
-            rows = [r for r in rows if r["step"] <= start_step]
+            rows = [r for r in rows if r["step"] < start_step or (
+                r["step"] == start_step and not (rerun_prefix and r["tag"].startswith(rerun_prefix)))]
             if torn:
                 warnings.warn(f"{self.csv_path}: dropped {len(torn)} malformed row(s) (lines {torn[:5]}), "
                               f"as a crash while writing leaves them", RuntimeWarning, stacklevel=2)
@@ -72,8 +78,15 @@ class RunLog:
                 warnings.warn(f"TensorBoard logging disabled ({e}); install tensorboard to enable it",
                               RuntimeWarning, stacklevel=2)
             else:
+                # TensorBoard purges whole steps, not tags: with a rerun, the start step's kept
+                # rows are written again after its purge.
+                purge = start_step if rerun_prefix else start_step + 1
                 self._writer = SummaryWriter(str(self.folder / "tensorboard"),
-                                             purge_step=start_step + 1 if start_step else None)
+                                             purge_step=purge if start_step else None)
+                if rerun_prefix:
+                    for r in rows:
+                        if r["step"] == start_step:
+                            self._writer.add_scalar(r["tag"], float(r["value"]), int(r["step"]))
 
     def scalars(self, step: int, values: Mapping[str, float], prefix: str = "") -> None:
         """Record ``values`` at ``step``, each under ``prefix + name``."""
