@@ -275,9 +275,30 @@ class TestCrops:
         # Keeps instance 0 partly (clipped), loses instance 1 (entirely outside).
         _, out = T.Crop(20, 0, 20, 25)(torch.rand(3, H, W), _target())
         assert out["labels"].tolist() == [1] and out["obj_ids"].tolist() == [3]
-        assert out["masks"].shape == (1, 25, 20) and out["visib_fract"].tolist() == [1.0]
+        assert out["masks"].shape == (1, 25, 20)
         assert out["boxes"].tolist() == [[-0.5, 9.5, 10.5, 20.5]]
         assert out["rotations"].shape == (1, 3, 3) and out["translations"].shape == (1, 3)
+        # 11 of the mask's 19 columns are left: the object is that much less visible.
+        assert out["visib_fract"].tolist() == pytest.approx([11 / 19])
+
+    def test_cuts_scale_visib_fract_by_the_share_of_the_mask_kept(self):
+        # Instance 1 (visib_fract 0.5, a 10x10 mask at rows 30:40, cols 40:50) cut at column 45:
+        # half of it is left. A zoom by 2 on the same window counts 4 output pixels per input pixel.
+        crop = T.Crop(0, 0, 45, H)
+        zoom = T.Zoom((2 * H, 90), roi=(-0.5, -0.5, 44.5, H - 0.5), context=1.0)
+        for cut in (crop, zoom):
+            _, out = cut(torch.rand(3, H, W), _target())
+            assert out["visib_fract"].dtype == torch.float32
+            assert out["visib_fract"].tolist() == pytest.approx([1.0, 0.25]), cut
+        # Nothing cut off: unchanged; without masks there is nothing to measure: unchanged.
+        _, out = T.Crop(0, 0, W, H)(torch.rand(3, H, W), _target())
+        assert out["visib_fract"].tolist() == [1.0, 0.5]
+        _, out = crop(torch.rand(3, H, W), _target(masks=False))
+        assert out["visib_fract"].tolist() == [1.0, 0.5]
+        # A resize and a pad cut nothing.
+        for transform in (T.Resize(scale=0.5), T.Pad(3)):
+            _, out = transform(torch.rand(3, H, W), _target())
+            assert out["visib_fract"].tolist() == [1.0, 0.5], transform
 
     def test_crop_drops_instance_whose_mask_vanishes(self):
         target = _target()

@@ -21,7 +21,10 @@ Transforms that cut the image (:class:`Crop`, :class:`RandomCrop`, :class:`Zoom`
 the new image, ``[-0.5, W' - 0.5] x [-0.5, H' - 0.5]``, and drop the instances left with an empty box
 (or an empty mask, when ``masks`` is present) from every per-instance field. A clipped box that was
 its mask's box (a visible box, the loaders' default) becomes the box of what is left of the mask;
-other boxes (e.g. YCB-Video's ``box="file"``) are only clipped. ``visib_fract`` is left as it was.
+other boxes (e.g. YCB-Video's ``box="file"``) are only clipped. ``visib_fract`` (the visible share
+of the object's projection) is multiplied by the share of its mask that is still in the image (mask
+pixels after the cut over those before, the latter times the cut's area scale for :class:`Zoom`), so
+an object half cut off is half as visible; without ``masks`` it is left as it was.
 
 **Photometric transforms** (:class:`ColorJitter`, :class:`GaussianBlur`, :class:`GaussianNoise`)
 change only the image. :class:`RandomBackground` also sets ``depth`` to ``0`` ("no measurement")
@@ -172,10 +175,29 @@ def _mask_box(masks: Tensor, i: int) -> Tensor | None:
     return None if mb is None else torch.from_numpy(mb)
 
 
+def _cut_visibility(target: Target, before: Target, area_scale: float) -> Target:
+    """Scale ``visib_fract`` by the share of each instance's mask that the cut kept (``area_scale``:
+    output pixels per input pixel); without masks it is left as it was."""
+    masks, old_masks, visib = target.get("masks"), before.get("masks"), target.get("visib_fract")
+    if (visib is None or masks is None or old_masks is None or masks.dim() != 3 or old_masks.dim() != 3
+            or not masks.shape[0] == old_masks.shape[0] == visib.shape[0]) or visib.numel() == 0:
+        return target
+    kept = (masks.flatten(1) != 0).sum(dim=1).to(torch.float64)
+    was = (old_masks.flatten(1) != 0).sum(dim=1).to(torch.float64) * area_scale
+    # Nearest-pixel resampling can count a few pixels more than the exact area: a share is <= 1.
+    share = torch.where(was > 0, (kept / was.clamp(min=1e-12)).clamp(max=1.0), torch.ones_like(was))
+    out = dict(target)
+    out["visib_fract"] = (visib.to(torch.float64) * share.to(visib.device)).to(visib.dtype)
+    return out
+
+
 def _clip_to_image(target: Target, height: int, width: int, before: Target | None = None,
-                   slack: float = 0.0) -> Target:
+                   slack: float = 0.0, area_scale: float = 1.0) -> Target:
     """Clip the boxes of a cut's output ``target`` to the image; ``before`` is the cut's input (the
-    same instances, in order), whose visible boxes (those equal to their mask's box) are tightened."""
+    same instances, in order), whose visible boxes (those equal to their mask's box) are tightened
+    and whose ``visib_fract`` is scaled by the share of the mask kept (:func:`_cut_visibility`)."""
+    if before is not None:
+        target = _cut_visibility(target, before, area_scale)
     if "boxes" not in target:
         return target
     b = target["boxes"].clone()
@@ -573,7 +595,7 @@ class Zoom:
         image = sample(image, "bilinear")
         out = _map_target(target, a_x, b_x, a_y, b_y)
         out = _dense_fields(out, lambda x, key: sample(x, "nearest"))
-        return image, _clip_to_image(out, Ho, Wo, target, slack=1.0)
+        return image, _clip_to_image(out, Ho, Wo, target, slack=1.0, area_scale=a_x * a_y)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(size={self.size}, roi={self.roi}, context={self.context})"
