@@ -163,6 +163,29 @@ class TestDeterminismAndResume:
         assert (r.num_rendered, r.num_skipped) == (NUM, 0)
         assert len(_json(scene / "scene_gt.json")) == NUM
 
+    def test_the_manifest_records_the_resolved_backend_and_a_resume_with_another_warns(self, tmp_path, require_gl):
+        # "auto" picks GL where a context opens and ray casting elsewhere: a split resumed on
+        # another machine would mix the two unnoticed.
+        out = tmp_path / "ds"
+        kw = {**SETTINGS, "num_images": 2}
+        r = generate_bop_dataset(out, demo_meshes(), backend="raycast", **{**kw, "num_images": 1})
+        manifest = out / "tvpose_synth_train_pbr.json"
+        assert r.backend == "raycast" and _json(manifest)["rendered_with"] == ["raycast"]
+        with pytest.warns(RuntimeWarning, match=r"the 'train_pbr' split's 1 earlier images were rendered with "
+                                                r"raycast, the 1 new ones with gl: masks and depth may differ"):
+            r = generate_bop_dataset(out, demo_meshes(), backend="gl", **kw)
+        assert (r.backend, r.num_rendered) == ("gl", 1) and _json(manifest)["rendered_with"] == ["gl", "raycast"]
+        # Complete: nothing rendered; the result names what the manifest holds, one backend or the
+        # requested one for a mix.
+        assert generate_bop_dataset(out, demo_meshes(), **kw).backend == "auto"
+        r = generate_bop_dataset(tmp_path / "one", demo_meshes(), backend="raycast", **kw)
+        assert generate_bop_dataset(tmp_path / "one", demo_meshes(), **kw).backend == "raycast"
+        # The same backend again: no warning, the record unchanged.
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            generate_bop_dataset(tmp_path / "one", demo_meshes(), backend="raycast", **{**kw, "num_images": 3})
+        assert _json(tmp_path / "one" / "tvpose_synth_train_pbr.json")["rendered_with"] == ["raycast"]
+
     def test_a_complete_split_is_resumed_without_writing_anything(self, dataset, tmp_path):
         # Every rank of a training run checks its data this way; a read-only copy must do.
         root, _ = dataset

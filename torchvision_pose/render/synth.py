@@ -90,8 +90,8 @@ class SynthResult:
         num_images: images the split now holds (``num_images`` asked for).
         num_rendered: images rendered by this call.
         num_skipped: images found finished and skipped (resume).
-        backend: the renderer used (``"gl"`` or ``"raycast"``; the requested one when nothing
-            was rendered).
+        backend: the renderer used (``"gl"`` or ``"raycast"``; when nothing was rendered, the one
+            the manifest records for the split's images, else the requested one).
         objects: the objects as an :class:`~torchvision_pose.objects.ObjectSet` (metres,
             ``obj_ids`` as written).
     """
@@ -890,11 +890,13 @@ def generate_bop_dataset(
 
     manifest_path = root / f"tvpose_synth_{split}.json"
     other_format = None  # the format of a split written by another version of the generator
+    rendered_with: list[str] = []  # the resolved backends of the images a resumed split holds
     if manifest_path.exists():
         old = _read_json(manifest_path)
+        rendered_with = list(old.get("rendered_with") or []) if resume else []
         if resume:
             other_format = old.get("format") if old.get("format") != cfg["format"] else None
-            ignored = ("backend", "format")
+            ignored = ("backend", "format", "rendered_with")
             ignored += tuple(k for k in _RECORDED_LATER if k not in old)
             diff = sorted(k for k in set(old) | set(cfg) if k not in ignored and old.get(k) != cfg.get(k))
             if "objects" in diff:  # other objects: their looks and rest rotations differ as a consequence
@@ -954,7 +956,8 @@ def generate_bop_dataset(
         # Complete, with the same settings: nothing is written (every rank of a training run checks
         # its data so; a dataset on a read-only mount is used as it is).
         return SynthResult(root=root, split_dir=split_dir, num_images=num_images, num_rendered=0,
-                           num_skipped=num_images, backend=backend, objects=object_set)
+                           num_skipped=num_images, backend=rendered_with[0] if len(rendered_with) == 1 else backend,
+                           objects=object_set)
     if resume:
         _check_writable(root)  # (resume=False checked it before removing the old scenes)
 
@@ -966,6 +969,8 @@ def generate_bop_dataset(
         "cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": float(depth_scale),
         "fx": float(K[0, 0]), "fy": float(K[1, 1]), "height": int(height), "width": int(width),
     })
+    if rendered_with:
+        cfg["rendered_with"] = rendered_with
     atomic_write_text(manifest_path, json.dumps(cfg, indent=1) + "\n")
     split_dir.mkdir(parents=True, exist_ok=True)
 
@@ -1023,6 +1028,17 @@ def generate_bop_dataset(
         warnings.warn(
             f"workers rendered with different backends: {sorted(backends_used)}", RuntimeWarning, stacklevel=2
         )
+    elif backends_used and skipped and rendered_with and set(rendered_with) != backends_used:
+        # "auto" resolved otherwise than for the images found (no GL context here, say): the two
+        # agree to about 99 % of the mask pixels and 1 mm of depth, not exactly.
+        warnings.warn(
+            f"{root}: the '{split}' split's {skipped} earlier images were rendered with {', '.join(rendered_with)}, "
+            f"the {len(todo)} new ones with {sorted(backends_used)[0]}: masks and depth may differ by a pixel at "
+            f"object edges between them (pass backend= to choose one)", RuntimeWarning, stacklevel=2
+        )
+    if backends_used - set(rendered_with):
+        cfg["rendered_with"] = sorted(set(rendered_with) | backends_used)
+        atomic_write_text(manifest_path, json.dumps(cfg, indent=1) + "\n")
     backend_name = sorted(backends_used)[0] if backends_used else backend
     return SynthResult(
         root=root, split_dir=split_dir, num_images=num_images, num_rendered=len(todo), num_skipped=skipped,
