@@ -197,6 +197,17 @@ class TestResize:
         _, b = T.Resize((2 * H, 2 * W))(torch.rand(3, H, W), _target())
         assert a["masks"].dtype == torch.bool and torch.equal(a["masks"], b["masks"].bool())
 
+    def test_a_mask_shrunk_away_keeps_its_instance(self):
+        # A one-pixel mask at an even row and column, shrunk by 2: nearest-exact samples the pixel
+        # centres 2i + 1 (odd) only.
+        target = _target()
+        target["masks"][1].zero_()
+        target["masks"][1, 30, 40] = 1
+        target["boxes"][1] = torch.tensor([39.5, 29.5, 40.5, 30.5], dtype=torch.float64)
+        _, out = T.Resize(scale=0.5)(torch.rand(3, H, W), target)
+        assert out["labels"].tolist() == [1, 2] and not out["masks"][1].any()
+        assert out["boxes"][1].tolist() == [19.5, 14.5, 20.0, 15.0]
+
     def test_bad_arguments(self):
         with pytest.raises(ValueError, match="exactly one of size and scale"):
             T.Resize((10, 10), scale=2.0)

@@ -307,7 +307,9 @@ class Resize:
     ``s_x = W' / W`` and ``s_y = H' / H`` exactly (with ``scale``, ``W' = round(W * scale)``, so the
     applied factor is the rounded one). The image is resampled bilinearly (antialiased when
     shrinking), ``masks`` and ``depth`` by the nearest pixel (``nearest-exact``, the same
-    pixel-centre map; depth values are never blended across an object edge).
+    pixel-centre map; depth values are never blended across an object edge). It drops no
+    instance: the object is still in the image, though a mask of a few pixels shrunk enough may
+    come out empty (its box, mapped exactly, stays).
 
     Args:
         size: ``(height, width)``, or an int for the shorter side (aspect kept, the longer side
