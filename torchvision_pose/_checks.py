@@ -24,6 +24,11 @@ def is_real_number(value: object) -> bool:
     return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
 
 
+def is_integer(value: object) -> bool:
+    """A Python or numpy integer, not a ``bool``."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
 def check_positive(value: object, name: str) -> float:
     """A finite number > 0 (a threshold, a limit), as a ``float``."""
     if not is_real_number(value) or not 0 < value < math.inf:  # type: ignore[operator]

@@ -3,6 +3,7 @@ the intrinsics with one and the same pixel map, so that a pixel keeps its ray.""
 
 from __future__ import annotations
 
+import math
 import os
 
 import numpy as np
@@ -211,7 +212,7 @@ class TestResize:
     def test_bad_arguments(self):
         with pytest.raises(ValueError, match="exactly one of size and scale"):
             T.Resize((10, 10), scale=2.0)
-        with pytest.raises(ValueError, match="scale must be a positive number"):
+        with pytest.raises(ValueError, match=r"scale must be a finite number > 0, instead got -1.0"):
             T.Resize(scale=-1.0)
         with pytest.raises(TypeError, match="image must be a torch.Tensor"):
             T.Resize(scale=2.0)(np.zeros((3, 4, 4)), {})
@@ -326,6 +327,34 @@ class TestCrops:
             T.Pad((1, 2, -3, 0))
         with pytest.raises(ValueError, match="roi must be"):
             T.Zoom(32, roi=(10, 10, 5, 20))
+
+    @pytest.mark.parametrize("make, match", [
+        (lambda: T.RandomCrop(True), r"size must be a positive int or a \(height, width\) pair, instead got True"),
+        (lambda: T.RandomCrop((True, 4)), r"size must be a positive int .*instead got \(True, 4\)"),
+        (lambda: T.RandomCrop(2.5), r"size must be a positive int .*instead got 2.5"),
+        (lambda: T.Resize(True), r"size must be a positive int .*instead got True"),
+        (lambda: T.Resize(scale=math.inf), r"scale must be a finite number > 0, instead got inf"),
+        (lambda: T.Crop(True, 0, 4, 4), r"left must be an int \(a pixel index\), instead got True"),
+        (lambda: T.Pad(True), r"padding must be an int or \(left, top, right, bottom\) of ints >= 0, instead got True"),
+        (lambda: T.Pad(2.0), r"padding must be .*instead got 2.0"),
+        (lambda: T.Zoom(16, context=math.inf), r"context must be a finite number > 0, instead got inf"),
+        (lambda: T.Zoom(16, context=math.nan), r"context must be a finite number > 0, instead got nan"),
+        (lambda: T.Zoom(16, context=True), r"context must be a finite number > 0, instead got True"),
+    ])
+    def test_bools_and_non_finite_numbers_are_refused(self, make, match):
+        # bool is an int subclass: Crop(True, ...) used to cut at pixel 1, Zoom(context=inf) at nan.
+        with pytest.raises((TypeError, ValueError), match=match):
+            make()
+
+    def test_numpy_integers_are_ints(self):
+        # Sizes computed with numpy (an image's shape // 2) are taken and stored as Python ints.
+        assert T.RandomCrop(np.int64(8)).size == (8, 8) and type(T.RandomCrop(np.int64(8)).size[0]) is int
+        assert T.Zoom((np.int32(8), 6)).size == (8, 6)
+        assert T.Pad(np.int64(2)).padding == (2, 2, 2, 2)
+        crop = T.Crop(np.int64(1), 0, np.int64(4), 4)
+        image, out = crop(torch.rand(3, H, W), _target())
+        assert image.shape == (3, 4, 4) and type(crop.left) is int
+        assert T.Resize(np.int64(24)).output_size(H, W) == (24, 32)
 
 
 class TestZoom:

@@ -46,6 +46,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from torchvision_pose._checks import check_positive, is_integer
 from torchvision_pose.datasets._boxes import mask_to_box
 
 __all__ = [
@@ -111,13 +112,15 @@ def _check_target(image: Tensor, target: Target, transform: str) -> None:
 
 def _pair(value: int | Sequence[int], name: str) -> tuple[int, int]:
     # (height, width) from an int or a pair, like torchvision.
-    if isinstance(value, int):
+    if is_integer(value):
         pair = (value, value)
+    elif isinstance(value, (str, bytes)) or not isinstance(value, Sequence | Tensor):
+        pair = (value,)
     else:
-        pair = tuple(value)
-    if len(pair) != 2 or not all(isinstance(v, int) and v > 0 for v in pair):
+        pair = tuple(value.tolist() if isinstance(value, Tensor) else value)
+    if len(pair) != 2 or not all(is_integer(v) and v > 0 for v in pair):
         raise ValueError(f"{name} must be a positive int or a (height, width) pair, instead got {value!r}")
-    return pair  # type: ignore[return-value]
+    return int(pair[0]), int(pair[1])
 
 
 # ---------------------------------------------------------------------------- target geometry
@@ -335,18 +338,20 @@ class Resize:
     ) -> None:
         if (size is None) == (scale is None):
             raise ValueError(f"give exactly one of size and scale, instead got size={size!r}, scale={scale!r}")
-        if size is not None and not isinstance(size, int):
+        if is_integer(size):
+            if size <= 0:  # type: ignore[operator]
+                raise ValueError(f"size must be positive, instead got {size}")
+            size = int(size)  # type: ignore[arg-type]
+        elif size is not None:
             size = _pair(size, "size")
-        elif isinstance(size, int) and size <= 0:
-            raise ValueError(f"size must be positive, instead got {size}")
-        if scale is not None and not (isinstance(scale, (int, float)) and scale > 0 and math.isfinite(scale)):
-            raise ValueError(f"scale must be a positive number, instead got {scale!r}")
+        if scale is not None:
+            scale = check_positive(scale, "scale")
         if max_size is not None:
             if not isinstance(size, int):
                 raise ValueError(f"max_size applies to an int size (the shorter side), as in torchvision, instead "
                                  f"got max_size={max_size!r} with {'scale' if size is None else 'size'}="
                                  f"{scale if size is None else size!r}")
-            if not (isinstance(max_size, int) and max_size > size):
+            if not (is_integer(max_size) and max_size > size):
                 raise ValueError(f"max_size must be an int larger than size={size}, instead got {max_size!r}")
         self.size, self.scale, self.max_size, self.antialias = size, scale, max_size, antialias
 
@@ -402,12 +407,12 @@ class Crop:
 
     def __init__(self, left: int, top: int, width: int, height: int) -> None:
         for name, v in (("left", left), ("top", top)):
-            if not isinstance(v, int):
+            if not is_integer(v):
                 raise TypeError(f"{name} must be an int (a pixel index), instead got {v!r}")
         for name, v in (("width", width), ("height", height)):
-            if not isinstance(v, int) or v <= 0:
+            if not is_integer(v) or v <= 0:
                 raise ValueError(f"{name} must be a positive int, instead got {v!r}")
-        self.left, self.top, self.width, self.height = left, top, width, height
+        self.left, self.top, self.width, self.height = int(left), int(top), int(width), int(height)
 
     def __call__(self, image: Tensor, target: Target) -> tuple[Tensor, Target]:
         return _crop(image, target, self.left, self.top, self.width, self.height)
@@ -473,12 +478,12 @@ class Pad:
     """
 
     def __init__(self, padding: int | Sequence[int], fill: float = 0.0) -> None:
-        pad = (padding,) * 4 if isinstance(padding, int) else tuple(padding)
-        if len(pad) != 4 or not all(isinstance(p, int) and p >= 0 for p in pad):
+        pad = (padding,) * 4 if is_integer(padding) else tuple(padding) if isinstance(padding, Sequence) else ()
+        if len(pad) != 4 or not all(is_integer(p) and p >= 0 for p in pad):
             raise ValueError(
                 f"padding must be an int or (left, top, right, bottom) of ints >= 0, instead got {padding!r}"
             )
-        self.padding, self.fill = pad, float(fill)
+        self.padding, self.fill = tuple(int(p) for p in pad), float(fill)
 
     def __call__(self, image: Tensor, target: Target) -> tuple[Tensor, Target]:
         _check_image(image)
@@ -536,9 +541,8 @@ class Zoom:
             if len(r) != 4 or not (r[2] > r[0] and r[3] > r[1]):
                 raise ValueError(f"roi must be (x1, y1, x2, y2) with x2 > x1 and y2 > y1, instead got {roi!r}")
             roi = r
-        if not (isinstance(context, (int, float)) and context > 0):
-            raise ValueError(f"context must be a positive number, instead got {context!r}")
-        self.roi, self.instance, self.context, self.keep_aspect = roi, instance, float(context), keep_aspect
+        context = check_positive(context, "context")
+        self.roi, self.instance, self.context, self.keep_aspect = roi, instance, context, keep_aspect
 
     def _roi(self, target: Target, height: int, width: int) -> list[float]:
         if self.roi is not None:
