@@ -1,7 +1,12 @@
+import numpy as np
 import pytest
 import torch
 
 from torchvision_pose import _checks
+from torchvision_pose.datasets import BOPDataset
+from torchvision_pose.engine.evaluate import evaluate_checkpoint
+from torchvision_pose.metrics import PoseEvaluator, evaluate, vsd
+from torchvision_pose.objects import ObjectSet
 
 
 class TestCheckShape:
@@ -80,3 +85,36 @@ def test_empty_intrinsics_batch():
 
 def test_half_precision_rotations():
     _checks.check_rotations(torch.eye(3, dtype=torch.bfloat16).expand(2, 3, 3))
+
+
+
+def test_is_integer_and_is_real_number():
+    assert _checks.is_integer(3) and _checks.is_integer(np.int64(3)) and not _checks.is_integer(True)
+    assert not _checks.is_integer(3.0) and not _checks.is_integer("3")
+    assert _checks.is_real_number(np.float32(0.5)) and not _checks.is_real_number(False)
+
+
+def _objects():
+    return ObjectSet.from_points([np.random.default_rng(0).random((8, 3))], num_points=8)
+
+
+@pytest.mark.parametrize("call, match", [
+    # bool is an int subclass: each of these took True as 1 before.
+    (lambda: PoseEvaluator(_objects(), image_width=True), r"image_width must be a positive integer, instead got True"),
+    (lambda: evaluate(None, [], _objects(), batch_size=True), r"batch_size must be a positive integer, instead got True"),
+    (lambda: BOPDataset(".", "test", min_visib_fract=True),
+     r"min_visib_fract must be a number in \[0, 1\], instead got True"),
+    (lambda: evaluate_checkpoint("model.pt", "out", score_threshold=True),
+     r"score_threshold must be a number in \[0, 1\], instead got True"),
+])
+def test_number_arguments_refuse_bools(call, match):
+    with pytest.raises(ValueError, match=match):
+        call()
+
+
+def test_vsd_delta_must_be_finite():
+    d = torch.ones(1, 4, 4, dtype=torch.float64)
+    K = torch.tensor([[10.0, 0, 1.5], [0, 10.0, 1.5], [0, 0, 1]], dtype=torch.float64)[None]
+    for delta in (float("inf"), True, -0.1):
+        with pytest.raises(ValueError, match=rf"delta must be a non-negative number, instead got {delta}"):
+            vsd(d, d, d, K, delta=delta, taus=[0.05])

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .._checks import ROTATION_ATOL, check_intrinsics
+from .._checks import ROTATION_ATOL, check_intrinsics, is_real_number
 from ..objects import ObjectSet
 from ._boxes import bop_bbox_to_xyxy
 from ._reading import (
@@ -193,7 +193,7 @@ class BOPDataset(torch.utils.data.Dataset):
                 )
         if box not in ("visib", "full"):
             raise ValueError(f"box must be 'visib' or 'full', instead got {box!r}")
-        if not (isinstance(min_visib_fract, (int, float)) and 0.0 <= min_visib_fract <= 1.0):
+        if not (is_real_number(min_visib_fract) and 0.0 <= min_visib_fract <= 1.0):
             raise ValueError(f"min_visib_fract must be a number in [0, 1], instead got {min_visib_fract!r}")
         if transforms is not None and not callable(transforms):
             raise TypeError(f"transforms must be callable, instead got {type(transforms).__name__}")

@@ -19,6 +19,7 @@ import torch
 from torch import nn
 from torch.utils.data import Dataset
 
+from torchvision_pose._checks import is_real_number
 from torchvision_pose.engine.data import batch_to_device, build_eval_loader
 from torchvision_pose.engine.distributed import DistInfo, broadcast_object, gather_objects, unwrap
 from torchvision_pose.engine.trainer import autocast
@@ -244,7 +245,7 @@ def evaluate_checkpoint(
     from torchvision_pose.engine.distributed import resolve_device
 
     dev = resolve_device(device)
-    if score_threshold is not None and not (isinstance(score_threshold, (int, float)) and 0 <= score_threshold <= 1):
+    if score_threshold is not None and not (is_real_number(score_threshold) and 0 <= score_threshold <= 1):
         raise ValueError(f"score_threshold must be a number in [0, 1], instead got {score_threshold!r}")
     model, objects, ckpt = load_trained_model(checkpoint, device=dev, score_threshold=score_threshold)
     cfg = ckpt.get("config") or {}

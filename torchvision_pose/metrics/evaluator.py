@@ -29,6 +29,7 @@ from torchvision_pose._checks import (
     check_rotations,
     check_shape,
     check_tensor,
+    is_integer,
 )
 from torchvision_pose.metrics import auc as _auc
 from torchvision_pose.metrics import pose_errors as _pe
@@ -169,7 +170,7 @@ class PoseEvaluator:
             raise TypeError(f"objects must be an ObjectSet, instead got {type(objects).__name__}")
         if matching not in _MATCHINGS:
             raise ValueError(f"matching must be one of {_MATCHINGS}, instead got {matching!r}")
-        if not (isinstance(image_width, int) and image_width > 0):
+        if not (is_integer(image_width) and image_width > 0):
             raise ValueError(f"image_width must be a positive integer, instead got {image_width!r}")
         check_positive(auc_max_threshold, "auc_max_threshold")
         check_positive(vsd_delta, "vsd_delta")
@@ -820,7 +821,7 @@ def evaluate(
         >>> evaluate(oracle, [(torch.zeros(3, 48, 64), tgt)], objs)["overall"]["auc_adds"]
         100.0
     """
-    if not (isinstance(batch_size, int) and batch_size > 0):
+    if not (is_integer(batch_size) and batch_size > 0):
         raise ValueError(f"batch_size must be a positive integer, instead got {batch_size!r}")
     ev = PoseEvaluator(objects, **evaluator_kwargs)
 

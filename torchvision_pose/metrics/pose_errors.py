@@ -48,6 +48,7 @@ from torchvision_pose._checks import (
     check_shape,
     check_symmetry_transforms,
     check_tensor,
+    is_real_number,
 )
 
 __all__ = [
@@ -938,7 +939,7 @@ def vsd(
         check_floating(d, name)
         check_finite(d, name)
     K = _f64(_check_K(K, n, depth_est.device, "depth_est"))
-    if not (isinstance(delta, (int, float)) and delta >= 0):
+    if not (is_real_number(delta) and 0 <= delta < math.inf):
         raise ValueError(f"delta must be a non-negative number, instead got {delta!r}")
     taus_t = torch.as_tensor(list(taus), dtype=torch.float64, device=depth_est.device)
     if taus_t.dim() != 1 or taus_t.numel() == 0:
