@@ -159,6 +159,8 @@ def test_other_input_normalization_is_allowed_but_said():
         ("pose_roi_output_size", (14, None), 7, "pose_roi_output_size=14 instead of 7"),
         # the same weights, another function of them: not to be mixed up silently
         ("pose_roi_all_levels", (False,), True, "pose_roi_all_levels=False instead of True"),
+        # the depth codes of the image prior, read with the RoI prior, give other depths
+        ("pose_depth_prior", ("image",), "roi", "pose_depth_prior='image' instead of 'roi'"),
     ],
 )
 def test_checkpoint_from_before_an_added_argument_reads_as_its_old_value(name, same, other, message):

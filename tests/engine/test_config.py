@@ -41,6 +41,12 @@ def test_layers_later_wins_and_dash_or_underscore_keys():
     assert (cfg.batch_size, cfg.lr, cfg.lr_schedule, cfg.val_split) == (8, 0.05, "cosine", None)
 
 
+def test_the_depth_prior_flag_reaches_the_builder():
+    cfg = config_from_sources(_parse(["--pose-depth-prior", "roi"]))
+    assert cfg.pose_depth_prior == "roi" and cfg.builder_kwargs()["pose_depth_prior"] == "roi"
+    assert TrainConfig().builder_kwargs()["pose_depth_prior"] == "image"
+
+
 def test_synthetic_size_and_model_kwargs_from_flags():
     cfg = config_from_sources(_parse(["--synthetic-size", "96", "72", "--model-kwargs", "a=1", "b=[1, 2]", "c=x"]))
     assert cfg.synthetic_size == [96, 72]
@@ -71,6 +77,9 @@ def test_synthetic_size_and_model_kwargs_from_flags():
         ({"model": "posercnn_mobilenet_v3_large_fpn", "weights_backbone": "ResNet18_Weights.IMAGENET1K_V1"},
          r"weights_backbone must name an entry of MobileNet_V3_Large_Weights"),
         ({"weights": "COCO_V1"}, r"weights: model posercnn_resnet18_fpn has no torchvision detector weights"),
+        ({"pose_depth_prior": "box"}, r"pose_depth_prior must be one of \('image', 'roi'\), instead got 'box'"),
+        ({"pose_parameterization": "direct", "pose_depth_prior": "roi"},
+         r"pose_depth_prior='roi' applies to pose_parameterization='roi'; the direct codes have no depth prior"),
     ],
 )
 def test_bad_options_name_the_option(mapping, message):

@@ -100,9 +100,10 @@ class TestTraining:
             dict(non_local_scale=True),
             dict(pose_roi_output_size=7),
             dict(pose_roi_output_size=7, pose_roi_all_levels=True),
+            dict(pose_depth_prior="roi"),
         ],
         ids=["6d", "class_agnostic", "no_non_local", "symmetric+corners", "direct", "non_local_scale", "roi_7x7",
-             "roi_7x7_all_levels"],
+             "roi_7x7_all_levels", "roi_depth_prior"],
     )
     def test_options(self, objects, kwargs):
         model = tiny_model(objects, **kwargs).train()
@@ -233,6 +234,27 @@ class TestTraining:
                             direct.objects.ref_sizes[labels - 1])
         torch.testing.assert_close(out["translations"], t, atol=1e-4, rtol=1e-4)
         torch.testing.assert_close(out["rotations"], R, atol=1e-4, rtol=1e-4)
+
+    def test_the_depth_prior_reaches_the_decoder(self, objects):
+        # The same weights, the other prior: the same codes, depths in the closed-form ratio.
+        torch.manual_seed(0)
+        image = tiny_model(objects).eval()
+        torch.manual_seed(0)
+        roi = tiny_model(objects, pose_depth_prior="roi").eval()
+        assert roi.pose_coder.depth_prior == "roi" and image.pose_coder.depth_prior == "image"
+        assert roi.roi_heads.pose_depth_prior == "roi"
+        with torch.no_grad():
+            a, b = image(images(1), intrinsics=camera())[0], roi(images(1), intrinsics=camera())[0]
+        assert torch.equal(a["boxes"], b["boxes"]) and a["boxes"].shape[0] > 0
+        K = camera()
+        centres = torch.stack([(a["boxes"][:, 0] + a["boxes"][:, 2]) / 2, (a["boxes"][:, 1] + a["boxes"][:, 3]) / 2,
+                               torch.ones(a["boxes"].shape[0])], 1)
+        rays = torch.linalg.solve(K, centres.T).T
+        ratio = (rays * rays).sum(1) ** 0.75  # z_prior(roi) / z_prior(image)
+        torch.testing.assert_close(b["translations"], a["translations"] * ratio[:, None], atol=1e-5, rtol=1e-4)
+        torch.testing.assert_close(b["rotations"], a["rotations"], atol=1e-6, rtol=0)
+        with pytest.raises(ValueError, match=r"depth_prior='roi' applies to the 'roi' parameterization"):
+            tiny_model(objects, pose_parameterization="direct", pose_depth_prior="roi")
 
     def test_rotation_repr_sets_the_predictor(self, objects):
         model = tiny_model(objects, rotation_repr="6d", class_agnostic_pose=True)

@@ -7,7 +7,15 @@ import torch
 from scipy.spatial.transform import Rotation
 from torch.autograd import gradcheck
 
-from torchvision_pose.ops import PoseCoder, decode_pose, decode_pose_direct, encode_pose, encode_pose_direct, roi_rotation
+from torchvision_pose.ops import (
+    DEPTH_PRIORS,
+    PoseCoder,
+    decode_pose,
+    decode_pose_direct,
+    encode_pose,
+    encode_pose_direct,
+    roi_rotation,
+)
 
 REPRS = ["quat", "6d"]
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -72,8 +80,9 @@ class TestPoseCoder:
 
     @pytest.mark.parametrize("camera", sorted(CAMERAS))
     @pytest.mark.parametrize("rotation_repr", REPRS)
-    def test_round_trip_float64(self, camera, rotation_repr):
-        coder, K = PoseCoder(rotation_repr), make_K(*CAMERAS[camera])
+    @pytest.mark.parametrize("depth_prior", DEPTH_PRIORS)
+    def test_round_trip_float64(self, camera, rotation_repr, depth_prior):
+        coder, K = PoseCoder(rotation_repr, depth_prior=depth_prior), make_K(*CAMERAS[camera])
         R, t, boxes, s = random_scene(200, K, seed=1)
         R2, t2 = coder.decode(*coder.encode(R, t, boxes, K, s), boxes, K, s)
         torch.testing.assert_close(R2, R, atol=1e-9, rtol=0)
@@ -114,8 +123,9 @@ class TestPoseCoder:
 
     @pytest.mark.parametrize("scale", [0.25, 0.5, 1.7, 3.0])
     @pytest.mark.parametrize("rotation_repr", REPRS)
-    def test_resize_invariance(self, scale, rotation_repr):
-        coder, K = PoseCoder(rotation_repr), make_K(*CAMERAS["standard"])
+    @pytest.mark.parametrize("depth_prior", DEPTH_PRIORS)
+    def test_resize_invariance(self, scale, rotation_repr, depth_prior):
+        coder, K = PoseCoder(rotation_repr, depth_prior=depth_prior), make_K(*CAMERAS["standard"])
         R, t, boxes, s = random_scene(50, K, seed=4)
         K_s = K.clone()
         K_s[:2] *= scale  # fx, skew, cx, fy, cy
@@ -346,6 +356,84 @@ class TestPoseCoder:
             )
         with pytest.raises(ValueError, match="num_rois must be a non-negative int"):
             PoseCoder().box_only_code(-1)
+
+
+class TestDepthPrior:
+    """The two depth priors against a projected sphere (numpy) and the closed form of the off-axis
+    stretch: a ball of radius r at distance D on a ray at angle theta images to an ellipse whose
+    area is 1 / cos^3 theta times the on-axis one."""
+
+    @staticmethod
+    def _sphere_codes(K, pixels, depth_prior, radius=0.05, distance=1.0):
+        # A Fibonacci sphere: the box of its projected points is the silhouette's to ~0.01 px.
+        n = 40_000
+        i = np.arange(n) + 0.5
+        polar, azimuth = np.arccos(1 - 2 * i / n), np.pi * (1 + 5**0.5) * i
+        ball = radius * np.stack([np.sin(polar) * np.cos(azimuth), np.sin(polar) * np.sin(azimuth), np.cos(polar)], 1)
+        centres, boxes = [], []
+        for u, v in pixels:
+            ray = np.linalg.solve(K.numpy(), [u, v, 1.0])
+            centre = distance * ray / np.linalg.norm(ray)
+            uv, _ = cv2.projectPoints(ball + centre, np.zeros(3), np.zeros(3), K.numpy(), None)
+            uv = uv[:, 0]
+            centres.append(centre)
+            boxes.append([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])
+        n_px = len(pixels)
+        _, trans = encode_pose(torch.eye(3, dtype=torch.float64).expand(n_px, 3, 3), torch.tensor(np.array(centres)),
+                               torch.tensor(boxes, dtype=torch.float64), K,
+                               torch.full((n_px,), 0.1, dtype=torch.float64), depth_prior=depth_prior)
+        return trans[:, 2]
+
+    def test_the_image_prior_reads_an_off_axis_object_nearer_and_the_roi_prior_does_not(self):
+        K = make_K()
+        # On the axis, along the x axis (the ellipse's axes along the box's) and on a diagonal.
+        pixels = [(320.0, 240.0), (620.0, 240.0), (620.0, 440.0), (20.0, 40.0)]
+        image = self._sphere_codes(K, pixels, "image")
+        roi = self._sphere_codes(K, pixels, "roi")
+        cos = np.array([1 / np.linalg.norm(np.linalg.solve(K.numpy(), [u, v, 1.0])) for u, v in pixels])
+        bias = -1.5 * np.log(cos)  # 0, 0.167, 0.231, 0.231
+        np.testing.assert_allclose((image - image[0]).numpy(), bias, atol=0.01)
+        assert bias[1] > 0.15
+        # The RoI prior gives one depth code wherever the ball is (the diagonal's box is a little
+        # larger than the ellipse's area implies: the ellipse is turned in it).
+        np.testing.assert_allclose((roi - roi[0]).numpy(), 0.0, atol=0.01)
+        torch.testing.assert_close(roi[0], image[0], atol=1e-12, rtol=0)  # on the axis they agree
+
+    @pytest.mark.parametrize("camera", sorted(CAMERAS))
+    def test_the_priors_differ_by_the_closed_form_factor(self, camera):
+        # The same pose and box: z_prior(roi) / z_prior(image) = 1 / cos^3/2 theta, theta the angle
+        # of the ray through the box centre to the optical axis (skew included).
+        K = make_K(*CAMERAS[camera])
+        R, t, boxes, s = random_scene(50, K, seed=11)
+        _, image = encode_pose(R, t, boxes, K, s)
+        _, roi = encode_pose(R, t, boxes, K, s, depth_prior="roi")
+        centres = torch.stack([(boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2,
+                               torch.ones(len(boxes), dtype=torch.float64)], 1)
+        rays = np.linalg.solve(K.numpy(), centres.numpy().T).T
+        cos = 1 / np.linalg.norm(rays, axis=1)
+        np.testing.assert_allclose((image[:, 2] - roi[:, 2]).numpy(), -1.5 * np.log(cos), rtol=0, atol=1e-12)
+        torch.testing.assert_close(roi[:, :2], image[:, :2], atol=1e-15, rtol=0)  # the offsets do not change
+
+    def test_box_only_code_decodes_to_the_roi_prior_depth(self):
+        K = make_K()
+        box = torch.tensor([[570.0, 390.0, 670.0, 490.0]], dtype=torch.float64)  # centred on (620, 440)
+        coder = PoseCoder(depth_prior="roi")
+        _, t = coder.decode(*coder.box_only_code(1, dtype=torch.float64), box, K, torch.tensor([0.1], dtype=torch.float64))
+        ray = np.array([0.5, 1 / 3, 1.0])
+        expected_distance = 0.1 * 600 / 100 * np.dot(ray, ray) ** 0.75
+        assert torch.linalg.vector_norm(t).item() == pytest.approx(expected_distance, rel=1e-12)
+
+    def test_bad_depth_prior(self):
+        with pytest.raises(ValueError, match=r"depth_prior must be one of \('image', 'roi'\), instead got 'area'"):
+            PoseCoder(depth_prior="area")
+        with pytest.raises(ValueError, match=r"depth_prior must be one of"):
+            decode_pose(torch.ones(1, 4), torch.zeros(1, 3), torch.tensor([[0.0, 0, 10, 10]]), torch.eye(3),
+                        torch.ones(1), depth_prior=None)
+        with pytest.raises(ValueError, match=r"depth_prior='roi' applies to the 'roi' parameterization; the direct "
+                                             r"codes have no depth prior"):
+            PoseCoder(parameterization="direct", depth_prior="roi")
+        assert repr(PoseCoder(depth_prior="roi")) == ("PoseCoder(rotation_repr='quat', parameterization='roi', "
+                                                      "depth_prior='roi')")
 
 
 # --- the direct (egocentric, image-plane) parameterization of the ablation ---

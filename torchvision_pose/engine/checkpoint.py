@@ -340,7 +340,7 @@ _SETTINGS = frozenset({
 # built with this value.
 # (Filled in on both sides: a value given explicitly equals the default left unset.)
 _ADDED_ARCHITECTURE_DEFAULTS = {"pose_parameterization": "roi", "non_local_scale": False, "pose_roi_output_size": 14,
-                               "pose_roi_all_levels": False}
+                               "pose_roi_all_levels": False, "pose_depth_prior": "image"}
 # Architecture arguments whose None stands for a value.
 _NONE_MEANS = {"pose_roi_output_size": 14}
 

@@ -97,6 +97,9 @@ class TrainConfig:
     pose_parameterization: str = _opt("roi", "pose codes: in the RoI's virtual camera (the paper's) or direct "
                                       "(egocentric rotation, image-plane offset, log depth; the ablation's "
                                       "baseline)", choices=("roi", "direct"), group="model")
+    pose_depth_prior: str = _opt("image", "the RoI codes' depth prior: from the box's area in the image, or in the "
+                                 "RoI camera (free of the off-axis stretch that reads objects near the image's "
+                                 "edges as nearer)", choices=("image", "roi"), group="model")
     pose_loss: str = _opt("points", "pose loss: point matching, its symmetric variant, corner "
                           "reprojection, or a sum", choices=POSE_LOSSES, group="model")
     class_agnostic: bool = _opt(False, "one pose output shared by all classes instead of one per class",
@@ -199,11 +202,15 @@ class TrainConfig:
         """Raise ``ValueError`` for inconsistent options (names the option and the value)."""
         for name, choices in (("dataset", DATASET_KINDS), ("optimizer", OPTIMIZERS), ("pose_loss", POSE_LOSSES),
                               ("rotation", ("quat", "6d")),
-                              ("pose_parameterization", ("roi", "direct")), ("synthetic_sampler", ("tabletop", "full")),
+                              ("pose_parameterization", ("roi", "direct")), ("pose_depth_prior", ("image", "roi")),
+                              ("synthetic_sampler", ("tabletop", "full")),
                               ("lr_schedule", LR_SCHEDULES), ("trainable", TRAINABLE), ("amp_dtype", AMP_DTYPES)):
             value = getattr(self, name)
             if value not in choices:
                 raise ValueError(f"{name} must be one of {choices}, instead got {value!r}")
+        if self.pose_parameterization == "direct" and self.pose_depth_prior != "image":
+            raise ValueError(f"pose_depth_prior={self.pose_depth_prior!r} applies to pose_parameterization='roi'; the "
+                             "direct codes have no depth prior")
         if self.epochs is not None and self.iterations is not None:
             raise ValueError(f"give one of epochs and iterations, instead got epochs={self.epochs} and "
                              f"iterations={self.iterations}")
@@ -277,6 +284,7 @@ class TrainConfig:
             "non_local": self.non_local,
             "rotation_repr": self.rotation,
             "pose_parameterization": self.pose_parameterization,
+            "pose_depth_prior": self.pose_depth_prior,
             "pose_loss": self.pose_loss,
             "class_agnostic_pose": self.class_agnostic,
         }

@@ -133,6 +133,7 @@ def _build_pose_branch(
     pose_roi_all_levels: bool,
     rotation_repr: str,
     pose_parameterization: str,
+    pose_depth_prior: str,
     non_local: bool,
     non_local_channels: int,
     non_local_scale: bool,
@@ -157,7 +158,7 @@ def _build_pose_branch(
         given = "box_only_pose=True" if box_only_pose else f"a given pose_roi_pool ({type(pose_roi_pool).__name__})"
         raise ValueError(f"pose_roi_all_levels=True builds the default pose RoI pooler, instead got {given}; pass "
                          "AllLevelsRoIAlign as pose_roi_pool instead")
-    coder = PoseCoder(rotation_repr, pose_parameterization)
+    coder = PoseCoder(rotation_repr, pose_parameterization, pose_depth_prior)
     head_scales = isinstance(pose_head, PoseHead) and pose_head.has_non_local and pose_head.non_local.use_scale
     if non_local_scale and (box_only_pose or (pose_head is not None and not head_scales)):
         given = "box_only_pose=True" if box_only_pose else f"a given pose_head ({type(pose_head).__name__})"
@@ -326,6 +327,10 @@ class PoseRCNN(FasterRCNN):
         pose_parameterization: ``"roi"`` (default: codes in the RoI's virtual camera, the paper's
             normalization) or ``"direct"`` (egocentric rotation, image-plane offset and log depth,
             the ablation's naive baseline); see :class:`~torchvision_pose.ops.PoseCoder`.
+        pose_depth_prior: the RoI codes' depth prior: ``"image"`` (default: from the box's area in
+            the image) or ``"roi"`` (from its area in the RoI camera, free of the off-axis stretch
+            that makes the image prior read objects near the image's edges as nearer;
+            :func:`~torchvision_pose.ops.encode_pose`).
         non_local: use the non-local block in the default head (``False``: the ablation).
         non_local_channels: the non-local block's ``inter_channels``.
         non_local_scale: divide the non-local affinities by ``sqrt(non_local_channels)``
@@ -365,6 +370,7 @@ class PoseRCNN(FasterRCNN):
         pose_roi_all_levels: bool = False,
         rotation_repr: str = "quat",
         pose_parameterization: str = "roi",
+        pose_depth_prior: str = "image",
         non_local: bool = True,
         non_local_channels: int = 128,
         non_local_scale: bool = False,
@@ -409,6 +415,7 @@ class PoseRCNN(FasterRCNN):
             pose_roi_all_levels=pose_roi_all_levels,
             rotation_repr=rotation_repr,
             pose_parameterization=pose_parameterization,
+            pose_depth_prior=pose_depth_prior,
             non_local=non_local,
             non_local_channels=non_local_channels,
             non_local_scale=non_local_scale,
@@ -635,6 +642,7 @@ def add_pose_head(
     pose_roi_all_levels: bool = False,
     rotation_repr: str = "quat",
     pose_parameterization: str = "roi",
+    pose_depth_prior: str = "image",
     non_local: bool = True,
     non_local_channels: int = 128,
     non_local_scale: bool = False,
@@ -697,6 +705,7 @@ def add_pose_head(
         pose_roi_all_levels=pose_roi_all_levels,
         rotation_repr=rotation_repr,
         pose_parameterization=pose_parameterization,
+        pose_depth_prior=pose_depth_prior,
         non_local=non_local,
         non_local_channels=non_local_channels,
         non_local_scale=non_local_scale,

@@ -588,10 +588,11 @@ class PoseRoIHeads(RoIHeads):
         self.pose_head = pose_head
         self.pose_predictor = pose_predictor
         self.objects = objects
-        # The coder is stateless but for its representation and parameterization; keeping only the
-        # strings lets a scripted copy (which drops plain Python attributes) rebuild it.
+        # The coder is stateless but for its representation, parameterization and depth prior;
+        # keeping only the strings lets a scripted copy (which drops plain Python attributes) rebuild it.
         self.rotation_repr: str = pose_coder.rotation_repr
         self.pose_parameterization: str = pose_coder.parameterization
+        self.pose_depth_prior: str = pose_coder.depth_prior
         self.pose_rois_per_image = pose_rois_per_image
         self.pose_gt_jitter = pose_gt_jitter
         self.pose_jitter_scale = float(pose_jitter_scale)
@@ -633,8 +634,8 @@ class PoseRoIHeads(RoIHeads):
     @property
     def pose_coder(self) -> PoseCoder:
         """The :class:`~torchvision_pose.ops.PoseCoder` of the pose branch (``rotation_repr``,
-        ``pose_parameterization``)."""
-        return PoseCoder(self.rotation_repr, self.pose_parameterization)
+        ``pose_parameterization``, ``pose_depth_prior``)."""
+        return PoseCoder(self.rotation_repr, self.pose_parameterization, self.pose_depth_prior)
 
     def has_pose(self) -> bool:
         """Whether the pose branch is present (all three of its modules)."""
@@ -726,7 +727,7 @@ class PoseRoIHeads(RoIHeads):
             [t["labels"] for t in targets],
             pose_matched_idxs,
             self.objects,
-            PoseCoder(self.rotation_repr, self.pose_parameterization),
+            PoseCoder(self.rotation_repr, self.pose_parameterization, self.pose_depth_prior),
             loss=self.pose_loss,
             point_weight=self.pose_point_weight,
             corner_weight=self.pose_corner_weight,
@@ -745,7 +746,7 @@ class PoseRoIHeads(RoIHeads):
     ) -> tuple[list[Tensor], list[Tensor], list[Tensor]]:
         return posercnn_inference(
             rot_codes, trans_codes, boxes, labels, intrinsics, self.objects,
-            PoseCoder(self.rotation_repr, self.pose_parameterization),
+            PoseCoder(self.rotation_repr, self.pose_parameterization, self.pose_depth_prior),
         )
 
     def forward(

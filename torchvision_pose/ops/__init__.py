@@ -26,6 +26,7 @@ from torchvision_pose.ops.losses import (
 )
 from torchvision_pose.ops.non_local import NonLocalBlock2d
 from torchvision_pose.ops.pose_coder import (
+    DEPTH_PRIORS,
     PARAMETERIZATIONS,
     PoseCoder,
     decode_pose,
@@ -58,6 +59,7 @@ __all__ = [
     "encode_pose_direct",
     "decode_pose_direct",
     "PARAMETERIZATIONS",
+    "DEPTH_PRIORS",
     "point_matching_loss",
     "symmetric_point_matching_loss",
     "corner_reprojection_loss",

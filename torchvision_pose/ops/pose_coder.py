@@ -8,7 +8,9 @@ Implements "Pose codes" of ``docs/conventions.md`` exactly. For a RoI with virtu
   6 values); decoding normalizes raw values, so every decoded rotation is in SO(3);
 * translation: ``t_roi = R_roi^T t_m2c = (x_r, y_r, z_r)``, encoded as
   ``delta_x = (fx / r_w) x_r / z_r``, ``delta_y = (fy / r_h) y_r / z_r`` and
-  ``delta_z = log(z_r / z_prior)`` with ``z_prior = s_ref sqrt(fx fy / (r_w r_h))``.
+  ``delta_z = log(z_r / z_prior)`` with ``z_prior = s_ref sqrt(fx fy / (r_w r_h))`` (the
+  ``"image"`` depth prior), or that times ``(1 + x^2 + y^2)^(3/4)``, ``(x, y, 1) = K^-1 [u_c, v_c, 1]``
+  (the ``"roi"`` prior: the box's area as the RoI camera sees it, without the off-axis stretch).
 
 The *direct* parameterization (:func:`encode_pose_direct`, ``PoseCoder(parameterization="direct")``)
 is the naive integration the virtual RoI camera replaces, kept for the ablation: the egocentric
@@ -52,7 +54,10 @@ from torchvision_pose.ops.rotations import (
     rotation_6d_to_matrix,
 )
 
-__all__ = ["PoseCoder", "encode_pose", "decode_pose", "encode_pose_direct", "decode_pose_direct", "PARAMETERIZATIONS"]
+__all__ = [
+    "PoseCoder", "encode_pose", "decode_pose", "encode_pose_direct", "decode_pose_direct", "PARAMETERIZATIONS",
+    "DEPTH_PRIORS",
+]
 
 _ROTATION_DIMS = {"quat": 4, "6d": 6}
 # The norm floor of the code normalizations (kornia.geometry.conversions.normalize_quaternion and
@@ -71,6 +76,12 @@ _DEPTH_CODE_CLIP = math.log(1e6)
 #: :func:`encode_pose_direct`).
 PARAMETERIZATIONS = ("roi", "direct")
 
+#: The choices of ``depth_prior`` (``docs/conventions.md``, "Translation"): ``"image"`` reads the
+#: depth from the box's area in the image; ``"roi"`` from its area as the RoI camera sees it, the
+#: image area times ``cos^3`` of the RoI ray's angle to the optical axis (the infinite homography's
+#: area scale there), so that an object off the axis, stretched in the image, is not taken as nearer.
+DEPTH_PRIORS = ("image", "roi")
+
 
 def _check_rotation_repr(rotation_repr: object) -> int:
     if not isinstance(rotation_repr, str) or rotation_repr not in _ROTATION_DIMS:
@@ -82,6 +93,12 @@ def _check_parameterization(parameterization: object) -> str:
     if not isinstance(parameterization, str) or parameterization not in PARAMETERIZATIONS:
         raise ValueError(f"parameterization must be one of {PARAMETERIZATIONS}, instead got {parameterization!r}")
     return parameterization
+
+
+def _check_depth_prior(depth_prior: object) -> str:
+    if not isinstance(depth_prior, str) or depth_prior not in DEPTH_PRIORS:
+        raise ValueError(f"depth_prior must be one of {DEPTH_PRIORS}, instead got {depth_prior!r}")
+    return depth_prior
 
 
 def _check_vector(value: object, length: int | str, name: str, reference: Tensor) -> Tensor:
@@ -177,11 +194,23 @@ def _check_code_inputs(
     return rot_code, trans_code, boxes, K
 
 
-def _depth_prior(K: Tensor, boxes: Tensor, ref_size: Tensor) -> Tensor:
-    """``z_prior = s_ref sqrt(fx fy / (r_w r_h))``, ``(N,)`` metres."""
-    _, _, rw, rh = _box_centre_size(boxes)
-    # (fx / r_w) (fy / r_h) rather than fx fy / (r_w r_h): fx fy overflows float16.
-    return ref_size * torch.sqrt((K[:, 0, 0] / rw) * (K[:, 1, 1] / rh))
+def _depth_prior(K: Tensor, boxes: Tensor, ref_size: Tensor, depth_prior: str = "image") -> Tensor:
+    """``z_prior = s_ref sqrt(fx fy / (r_w r_h))``, ``(N,)`` metres, times ``(1 + x^2 + y^2)^(3/4)``
+    for the ``"roi"`` prior.
+
+    An object at distance ``z_r`` on a ray at angle ``theta`` from the optical axis spans
+    ``f s / z_r`` in the RoI camera, but its image is stretched by ``1 / cos^2 theta`` along the
+    radial direction and ``1 / cos theta`` across it, so its image area is ``1 / cos^3 theta`` larger
+    and the image prior reads it ``cos^(3/2) theta`` nearer. With ``(x, y, 1) = K^-1 [u_c, v_c, 1]``,
+    ``1 / cos^2 theta = 1 + x^2 + y^2``.
+    """
+    uc, vc, rw, rh = _box_centre_size(boxes)
+    # sqrt(fx / r_w) sqrt(fy / r_h) rather than sqrt(fx fy / (r_w r_h)): the products overflow float16.
+    prior = ref_size * torch.sqrt(K[:, 0, 0] / rw) * torch.sqrt(K[:, 1, 1] / rh)
+    if depth_prior == "roi":
+        x, y = _backproject(K, uc, vc)
+        prior = prior * (1 + x * x + y * y) ** 0.75
+    return prior
 
 
 def encode_pose(
@@ -192,6 +221,7 @@ def encode_pose(
     ref_size: Tensor,
     *,
     rotation_repr: str = "quat",
+    depth_prior: str = "image",
     validate: bool = True,
 ) -> tuple[Tensor, Tensor]:
     r"""Encode object poses as per-RoI regression codes (``docs/conventions.md``, "Pose codes").
@@ -205,6 +235,8 @@ def encode_pose(
         ref_size: per-RoI reference size ``s_ref`` ``(N,)``, metres.
         rotation_repr: ``"quat"`` (4 values, ``(w, x, y, z)``, ``w >= 0``) or ``"6d"`` (6 values,
             the first two columns of ``R_m2roi``).
+        depth_prior: ``"image"`` (the box's area in the image) or ``"roi"`` (its area in the RoI
+            camera: off the optical axis, the image prior is biased, :data:`DEPTH_PRIORS`).
         validate: check shapes, dtypes, finiteness, that ``R_m2c`` are rotations and that the
             objects are in front of the camera. ``False`` skips every check (and every
             host-device sync) for a hot path with known-good inputs.
@@ -222,6 +254,7 @@ def encode_pose(
         (tensor([[1., 0., 0., 0.]]), tensor([[0., 0., 0.]]))
     """
     rot_dim = _check_rotation_repr(rotation_repr)
+    _check_depth_prior(depth_prior)
     if validate:
         R_m2c, t_m2c, boxes, K = _check_pose_inputs(R_m2c, t_m2c, boxes, K)
         ref_size = _check_ref_size(ref_size, boxes, K)
@@ -244,7 +277,7 @@ def encode_pose(
     fx, fy = K[:, 0, 0], K[:, 1, 1]
     delta_x = fx / rw * x_r / z_r
     delta_y = fy / rh * y_r / z_r
-    delta_z = torch.log(z_r / _depth_prior(K, boxes, ref_size))
+    delta_z = torch.log(z_r / _depth_prior(K, boxes, ref_size, depth_prior))
     return rot_code, torch.stack([delta_x, delta_y, delta_z], dim=-1)
 
 
@@ -256,6 +289,7 @@ def decode_pose(
     ref_size: Tensor,
     *,
     rotation_repr: str = "quat",
+    depth_prior: str = "image",
     validate: bool = True,
 ) -> tuple[Tensor, Tensor]:
     r"""Decode per-RoI regression codes into poses; the exact inverse of :func:`encode_pose`.
@@ -273,6 +307,7 @@ def decode_pose(
         K: intrinsics ``(3, 3)`` shared by all RoIs, or ``(N, 3, 3)``.
         ref_size: per-RoI reference size ``s_ref`` ``(N,)``, metres.
         rotation_repr: ``"quat"`` or ``"6d"``.
+        depth_prior: ``"image"`` or ``"roi"``, as the codes were encoded (:func:`encode_pose`).
         validate: check shapes, dtypes, finiteness and that ``rot_code`` is not degenerate.
             ``False`` skips every check for the model's hot path.
 
@@ -288,6 +323,7 @@ def decode_pose(
         tensor([[0.0000, 0.0000, 0.6000]])
     """
     rot_dim = _check_rotation_repr(rotation_repr)
+    _check_depth_prior(depth_prior)
     if validate:
         rot_code, trans_code, boxes, K = _check_code_inputs(rot_code, trans_code, boxes, K, rotation_repr)
         ref_size = _check_ref_size(ref_size, boxes, K)
@@ -300,7 +336,7 @@ def decode_pose(
     delta_x, delta_y, delta_z = trans_code.unbind(-1)
     _, _, rw, rh = _box_centre_size(boxes)
     fx, fy = K[:, 0, 0], K[:, 1, 1]
-    z_r = _depth_prior(K, boxes, ref_size) * torch.exp(delta_z.clamp(-_DEPTH_CODE_CLIP, _DEPTH_CODE_CLIP))
+    z_r = _depth_prior(K, boxes, ref_size, depth_prior) * torch.exp(delta_z.clamp(-_DEPTH_CODE_CLIP, _DEPTH_CODE_CLIP))
     x_r = delta_x * z_r * rw / fx
     y_r = delta_y * z_r * rh / fy
     t_roi = torch.stack([x_r, y_r, z_r], dim=-1)
@@ -429,6 +465,9 @@ class PoseCoder:
         parameterization: ``"roi"`` (default, the paper's virtual RoI camera: :func:`encode_pose`)
             or ``"direct"`` (egocentric rotation, image-plane offset and log depth, the ablation's
             baseline: :func:`encode_pose_direct`). ``ref_size`` is unused by ``"direct"``.
+        depth_prior: the ``"roi"`` parameterization's depth prior, ``"image"`` (default) or
+            ``"roi"`` (:func:`encode_pose`); the direct codes have none, so only ``"image"`` goes
+            with ``"direct"``.
 
     Example:
         >>> coder = PoseCoder("6d")
@@ -443,10 +482,14 @@ class PoseCoder:
         (True, True)
     """
 
-    def __init__(self, rotation_repr: str = "quat", parameterization: str = "roi") -> None:
+    def __init__(self, rotation_repr: str = "quat", parameterization: str = "roi", depth_prior: str = "image") -> None:
         _check_rotation_repr(rotation_repr)
         self.rotation_repr = rotation_repr
         self.parameterization = _check_parameterization(parameterization)
+        self.depth_prior = _check_depth_prior(depth_prior)
+        if parameterization == "direct" and depth_prior != "image":
+            raise ValueError(f"depth_prior={depth_prior!r} applies to the 'roi' parameterization; the direct codes "
+                             "have no depth prior (log depth in metres), so leave depth_prior='image'")
 
     @property
     def rotation_dim(self) -> int:
@@ -467,7 +510,8 @@ class PoseCoder:
         :func:`encode_pose_direct`."""
         if self.parameterization == "direct":
             return encode_pose_direct(R_m2c, t_m2c, boxes, K, rotation_repr=self.rotation_repr, validate=validate)
-        return encode_pose(R_m2c, t_m2c, boxes, K, ref_size, rotation_repr=self.rotation_repr, validate=validate)
+        return encode_pose(R_m2c, t_m2c, boxes, K, ref_size, rotation_repr=self.rotation_repr,
+                           depth_prior=self.depth_prior, validate=validate)
 
     def decode(
         self,
@@ -484,9 +528,8 @@ class PoseCoder:
             return decode_pose_direct(
                 rot_code, trans_code, boxes, K, rotation_repr=self.rotation_repr, validate=validate
             )
-        return decode_pose(
-            rot_code, trans_code, boxes, K, ref_size, rotation_repr=self.rotation_repr, validate=validate
-        )
+        return decode_pose(rot_code, trans_code, boxes, K, ref_size, rotation_repr=self.rotation_repr,
+                           depth_prior=self.depth_prior, validate=validate)
 
     def box_only_code(
         self, num_rois: int, *, dtype: torch.dtype | None = None, device: torch.device | str | None = None
@@ -509,4 +552,6 @@ class PoseCoder:
         return rot, trans
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(rotation_repr={self.rotation_repr!r}, parameterization={self.parameterization!r})"
+        prior = f", depth_prior={self.depth_prior!r}" if self.depth_prior != "image" else ""
+        return (f"{type(self).__name__}(rotation_repr={self.rotation_repr!r}, "
+                f"parameterization={self.parameterization!r}{prior})")
