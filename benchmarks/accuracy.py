@@ -34,6 +34,9 @@ Variants, trained with the same data, seed and budget, evaluated with ``PoseEval
 10. ``roi_7x7`` and ``roi_nl_7x7_6d``, not in the paper: ``roi`` and ``roi_nl_6d`` on 7x7 RoIs,
     the non-local block's and the 6D output's effect on the cheaper head, at the budgets only it
     reaches here (``roi_7x7`` with every seed, paired with ``roi_nl_7x7``).
+11. ``roi_nl_7x7_roi_prior``, not the library's default: ``roi_nl_7x7`` with the ``"roi"`` depth
+    prior (``pose_depth_prior="roi"``, ``docs/conventions.md``), which removes the image prior's
+    off-axis bias of the depth code.
 
 The schedule of a budget (``BUDGETS``) is staged as the demo's: detector and pose head jointly,
 then the pose head alone on many jittered ground-truth RoIs (``docs/training.md``). Each run lives
@@ -130,13 +133,18 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # output at the budgets only the cheaper head reaches here (its pose step is 4x cheaper).
     "roi_7x7": {"non_local": False, "model_kwargs": {"pose_roi_output_size": 7}},
     "roi_nl_7x7_6d": {"non_local": True, "rotation": "6d", "model_kwargs": {"pose_roi_output_size": 7}},
+    # Not in the library's default: roi_nl_7x7 with the depth prior read in the RoI camera
+    # (pose_depth_prior="roi"), free of the image prior's off-axis bias (-1.5 log cos theta, up to
+    # about 0.2 at the CPU suites' image edges), which the pooled features cannot see: is that bias
+    # part of the translation error? Pose branch only: the same detector as every other variant.
+    "roi_nl_7x7_roi_prior": {"non_local": True, "pose_depth_prior": "roi", "model_kwargs": {"pose_roi_output_size": 7}},
 }
 #: Variants run with every seed (the comparison the targets ask a spread for); the others run
 #: with the first seed only.
 SEEDED_VARIANTS = ("direct", "roi", "roi_nl", "roi_nl_scaled", "roi_nl_7x7", "roi_nl_7x7_all", "roi_7x7")
 #: Run order within a seed: the comparison first.
 ORDER = ("roi_nl", "roi", "direct", "roi_nl_sym", "roi_nl_6d", "roi_nl_scaled", "roi_nl_wide", "roi_nl_7x7",
-         "roi_nl_7x7_all", "roi_7x7", "roi_nl_7x7_6d")
+         "roi_nl_7x7_all", "roi_7x7", "roi_nl_7x7_6d", "roi_nl_7x7_roi_prior")
 #: The paper's full model (its detector stage is the shared one of a ``shared_detector`` budget).
 FULL_MODEL = "roi_nl"
 #: What stands in for the full model in a report without its runs (its box-only floor, its targets),

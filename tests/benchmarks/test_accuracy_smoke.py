@@ -307,7 +307,7 @@ def test_plan_runs_the_comparison_with_every_seed_and_extras_once():
     plan = acc.planned_runs([0, 1], list(acc.VARIANTS))
     assert plan == [(0, "roi_nl"), (0, "roi"), (0, "direct"), (0, "roi_nl_sym"), (0, "roi_nl_6d"),
                     (0, "roi_nl_scaled"), (0, "roi_nl_wide"), (0, "roi_nl_7x7"), (0, "roi_nl_7x7_all"),
-                    (0, "roi_7x7"), (0, "roi_nl_7x7_6d"), (1, "roi_nl"), (1, "roi"),
+                    (0, "roi_7x7"), (0, "roi_nl_7x7_6d"), (0, "roi_nl_7x7_roi_prior"), (1, "roi_nl"), (1, "roi"),
                     (1, "direct"), (1, "roi_nl_scaled"), (1, "roi_nl_7x7"), (1, "roi_nl_7x7_all"), (1, "roi_7x7")]
     assert acc.planned_runs([3], ["direct"]) == [(3, "direct")]
 
