@@ -6,7 +6,7 @@ from torch import nn
 from torch.autograd import gradcheck
 
 from torchvision_pose.ops import NonLocalBlock2d
-from torchvision_pose.ops.non_local import _floor_affinities
+from torchvision_pose.ops.non_local import _floor_affinities, _softmax_attention
 
 MODES = ["embedded_gaussian", "dot_product", "gaussian"]
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -140,6 +140,30 @@ class TestNonLocalBlock2d:
             margin = math.log(3) - 2 * math.log(torch.finfo(dtype).eps)
             expected = torch.tensor([[[0.0, -10.0, -margin]]], dtype=dtype)
             torch.testing.assert_close(_floor_affinities(sharp), expected, msg=str(dtype))
+
+    @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+    def test_half_precision_affinities_keep_a_sharp_attention(self, dtype):
+        # Near 4096 bfloat16's spacing is 32: a floor of max - 12.4 rounds onto the max there, and
+        # flooring in bfloat16 would raise every entry to it (a uniform attention).
+        row = torch.tensor([[[4160.0, 4128.0, 0.0]]], dtype=dtype)
+        if dtype == torch.bfloat16:
+            assert torch.equal(_floor_affinities(row), torch.full_like(row, 4160.0))  # why it is not done so
+        weights = _softmax_attention(row, floor=True)
+        assert weights.dtype == dtype
+        expected = torch.softmax(torch.tensor([4160.0, 4128.0, 0.0], dtype=torch.float64), 0)
+        torch.testing.assert_close(weights[0, 0].double(), expected, atol=1e-3, rtol=0)
+        if dtype != torch.bfloat16:
+            return
+        # A bfloat16 block with affinities near 4e5 (spacing 2048): the attention of its float32
+        # copy (flooring in bfloat16 was off by 0.94 here).
+        torch.manual_seed(3)
+        block = NonLocalBlock2d(8, inter_channels=8, bn_layer=False)
+        x = 300.0 * torch.randn(2, 8, 4, 4)
+        with torch.no_grad():
+            reference = block.attention(x)
+            half = block.to(dtype).attention(x.to(dtype))
+        assert reference.amax(-1).min() > 0.99  # sharp rows
+        torch.testing.assert_close(half.float(), reference, atol=1e-3, rtol=0)
 
     @pytest.mark.parametrize("mode", MODES)
     def test_attention_is_the_weights_of_the_output(self, mode):

@@ -36,6 +36,19 @@ def _floor_affinities(affinity: Tensor) -> Tensor:
     return affinity.clamp(min=floor)
 
 
+def _softmax_attention(affinity: Tensor, floor: bool) -> Tensor:
+    """The softmax over ``j`` of ``affinity`` ``(B, N_i, N_j)``, floored first if ``floor``, in the
+    affinity's dtype. Half-precision affinities are floored and normalized in float32: their
+    spacing (32 near 4096 in bfloat16) is coarser than the floor's margin (about 14), which would
+    round the floor onto the row's maximum and make the attention uniform."""
+    dtype = affinity.dtype
+    if dtype == torch.float16 or dtype == torch.bfloat16:
+        affinity = affinity.float()
+    if floor:
+        affinity = _floor_affinities(affinity)
+    return torch.softmax(affinity, dim=-1).to(dtype)
+
+
 def _positions(x: Tensor) -> Tensor:
     """``(B, C, H, W) -> (B, C, H * W)``, the batch size the inferred one: ``flatten(2)`` exports to
     ONNX as a reshape to ``(B, C, -1)``, which onnxruntime cannot resolve for ``B = 0`` (an image
@@ -188,9 +201,7 @@ class NonLocalBlock2d(nn.Module):
         affinity = self.affinity(x)
         if self.mode == "dot_product":
             return affinity / affinity.shape[-1]
-        if self.floor_affinities:
-            affinity = _floor_affinities(affinity)
-        return torch.softmax(affinity, dim=-1)
+        return _softmax_attention(affinity, self.floor_affinities)
 
     def forward(self, x: Tensor) -> Tensor:
         attention = self.attention(x)  # checks x
