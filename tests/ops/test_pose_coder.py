@@ -114,6 +114,36 @@ class TestPoseCoder:
         assert R2.dtype == t2.dtype == dtype
         torch.testing.assert_close(t2.double(), t.double(), atol=0.05, rtol=0.05)
 
+    @pytest.mark.parametrize("parameterization", ["roi", "direct"])
+    def test_float16_stays_finite_where_its_range_ends(self, parameterization):
+        # Computed in float32 and rounded once: exp(12) > 65504 and fx fy / (r_w r_h) of a 2 px box
+        # at fx = 600 overflowed float16 step by step (an inf depth, then 0 * inf = NaN).
+        h = torch.float16
+        coder = PoseCoder(parameterization=parameterization)
+        K = make_K(dtype=h)
+        boxes = torch.tensor([[300.0, 200.0, 340.0, 240.0], [319.0, 239.0, 321.0, 241.0]], dtype=h)
+        s = torch.tensor([0.1, 0.1], dtype=h)
+        rot = torch.tensor([[1.0, 0.0, 0.0, 0.0]] * 2, dtype=h)
+        for delta_z in (12.0, 100.0, -100.0):
+            _, t = coder.decode(rot, torch.tensor([[0.1, 0.0, delta_z]] * 2, dtype=h), boxes, K, s)
+            assert t.dtype == h and bool(torch.isfinite(t).all()), (delta_z, t)
+        # The tiny box's prior (30 m here) and its round trip.
+        t = torch.tensor([[0.0, 0.0, 2.0], [0.0, 0.0, 30.0]], dtype=h)
+        R = torch.eye(3, dtype=h).expand(2, 3, 3)
+        rot, trans = coder.encode(R, t, boxes, K, s)
+        assert bool(torch.isfinite(trans).all())
+        _, t2 = coder.decode(rot, trans, boxes, K, s)
+        torch.testing.assert_close(t2.float(), t.float(), atol=0.05, rtol=0.01)
+
+    def test_a_large_float16_6d_code_is_valid(self):
+        # |a1| |a2| = 67600 > 65504: the parallel-columns check overflowed and refused it.
+        K = make_K(dtype=torch.float16)
+        box = torch.tensor([[300.0, 220.0, 340.0, 260.0]], dtype=torch.float16)  # centred: R_roi = I
+        code = torch.tensor([[260.0, 0.0, 0.0, 0.0, 260.0, 0.0]], dtype=torch.float16)
+        R, _ = decode_pose(code, torch.zeros(1, 3, dtype=torch.float16), box, K, torch.tensor([0.1], dtype=torch.float16),
+                           rotation_repr="6d")
+        torch.testing.assert_close(R[0].float(), torch.eye(3), atol=1e-3, rtol=0)
+
     @pytest.mark.parametrize("rotation_repr", REPRS)
     def test_vectorised_10k(self, rotation_repr):
         coder, K = PoseCoder(rotation_repr), make_K()

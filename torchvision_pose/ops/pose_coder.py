@@ -19,8 +19,10 @@ rotation ``R_m2c`` itself, the projected object centre relative to the box,
 
 One differentiable code path (Kornia's axis-angle -> matrix for ``R_roi``, quaternion -> matrix or
 Gram-Schmidt for the rotation) serves training targets, training losses and inference alike.
-Everything is batched over RoIs, keeps the dtype and device, and the codes do not change when
-the image is resized (``K`` and the boxes mapped by the same pixel scaling).
+Everything is batched over RoIs, keeps the dtype and device (float16 and bfloat16 inputs are
+computed in float32 and rounded once, a decoded translation saturating at the dtype's largest
+value), and the codes do not change when the image is resized (``K`` and the boxes mapped by the
+same pixel scaling).
 """
 
 from __future__ import annotations
@@ -95,6 +97,25 @@ def _check_parameterization(parameterization: object) -> str:
     return parameterization
 
 
+#: Half precision is computed in float32 and rounded once at the end: float16's 65504 is below
+#: fx fy, exp(delta_z) beyond 11 and z_prior of a small box (the rounding of every step would also
+#: add up).
+_HALF_DTYPES = (torch.float16, torch.bfloat16)
+
+
+def _upcast(*tensors: Tensor) -> tuple[Tensor, ...]:
+    """The tensors in float32 if they are in half precision, else as they are."""
+    return tuple(t.float() if t.dtype in _HALF_DTYPES else t for t in tensors)
+
+
+def _round_to(x: Tensor, dtype: torch.dtype) -> Tensor:
+    """``x`` in ``dtype``, saturated at its largest finite value (a far decoded depth stays finite)."""
+    if x.dtype == dtype:
+        return x
+    big = torch.finfo(dtype).max
+    return x.clamp(-big, big).to(dtype)
+
+
 def _check_depth_prior(depth_prior: object) -> str:
     if not isinstance(depth_prior, str) or depth_prior not in DEPTH_PRIORS:
         raise ValueError(f"depth_prior must be one of {DEPTH_PRIORS}, instead got {depth_prior!r}")
@@ -145,6 +166,8 @@ def _check_rotation_code(rot_code: Tensor, rotation_repr: str, name: str = "rot_
     if not rot_code.numel():
         return
     floor = max(torch.finfo(rot_code.dtype).tiny, _NORMALIZE_FLOOR)
+    eps = torch.finfo(rot_code.dtype).eps
+    (rot_code,) = _upcast(rot_code)  # |a1| |a2| of a valid float16 code can pass 65504
     if rotation_repr == "quat":
         norm = torch.linalg.vector_norm(rot_code, dim=-1)
         bad = norm <= floor
@@ -155,7 +178,7 @@ def _check_rotation_code(rot_code: Tensor, rotation_repr: str, name: str = "rot_
         n1 = torch.linalg.vector_norm(a1, dim=-1)
         scale = n1 * torch.linalg.vector_norm(a2, dim=-1)
         # cross / |a1| is the length of a2's part orthogonal to a1, which Gram-Schmidt normalizes.
-        bad = (cross <= torch.finfo(rot_code.dtype).eps * scale) | (n1 <= floor) | (cross <= floor * n1)
+        bad = (cross <= eps * scale) | (n1 <= floor) | (cross <= floor * n1)
         what = (f"two linearly independent columns (the first, and the second's part orthogonal to it, of "
                 f"norm above {floor:.3g})")
     if bool(bad.any()):
@@ -258,6 +281,8 @@ def encode_pose(
     if validate:
         R_m2c, t_m2c, boxes, K = _check_pose_inputs(R_m2c, t_m2c, boxes, K)
         ref_size = _check_ref_size(ref_size, boxes, K)
+    dtype = K.dtype
+    R_m2c, t_m2c, boxes, K, ref_size = _upcast(R_m2c, t_m2c, boxes, K, ref_size)
     K = _expand_intrinsics(K, boxes.shape[0])
     R_roi = _roi_rotation(K, boxes)
     R_roi_t = R_roi.transpose(-1, -2)
@@ -278,7 +303,7 @@ def encode_pose(
     delta_x = fx / rw * x_r / z_r
     delta_y = fy / rh * y_r / z_r
     delta_z = torch.log(z_r / _depth_prior(K, boxes, ref_size, depth_prior))
-    return rot_code, torch.stack([delta_x, delta_y, delta_z], dim=-1)
+    return _round_to(rot_code, dtype), _round_to(torch.stack([delta_x, delta_y, delta_z], dim=-1), dtype)
 
 
 def decode_pose(
@@ -327,6 +352,8 @@ def decode_pose(
     if validate:
         rot_code, trans_code, boxes, K = _check_code_inputs(rot_code, trans_code, boxes, K, rotation_repr)
         ref_size = _check_ref_size(ref_size, boxes, K)
+    dtype = K.dtype
+    rot_code, trans_code, boxes, K, ref_size = _upcast(rot_code, trans_code, boxes, K, ref_size)
     K = _expand_intrinsics(K, boxes.shape[0])
     R_roi = _roi_rotation(K, boxes)
 
@@ -341,7 +368,7 @@ def decode_pose(
     y_r = delta_y * z_r * rh / fy
     t_roi = torch.stack([x_r, y_r, z_r], dim=-1)
     t_m2c = (R_roi @ t_roi.unsqueeze(-1)).squeeze(-1)
-    return R_m2c, t_m2c
+    return _round_to(R_m2c, dtype), _round_to(t_m2c, dtype)
 
 
 def encode_pose_direct(
@@ -398,13 +425,16 @@ def encode_pose_direct(
                 f"t_m2c must place the object in front of the camera (z > 0), instead got {t_m2c[i].tolist()} "
                 f"at index {i}"
             )
+    dtype = K.dtype
+    R_m2c, t_m2c, boxes, K = _upcast(R_m2c, t_m2c, boxes, K)
     K = _expand_intrinsics(K, boxes.shape[0])
     rot_code = matrix_to_quaternion(R_m2c) if rot_dim == 4 else matrix_to_rotation_6d(R_m2c)
     p = (K @ t_m2c.unsqueeze(-1)).squeeze(-1)
     z = t_m2c[:, 2]
     u, v = p[:, 0] / p[:, 2], p[:, 1] / p[:, 2]
     bx, by, bw, bh = _box_centre_size(boxes)
-    return rot_code, torch.stack([(u - bx) / bw, (v - by) / bh, torch.log(z)], dim=-1)
+    trans_code = torch.stack([(u - bx) / bw, (v - by) / bh, torch.log(z)], dim=-1)
+    return _round_to(rot_code, dtype), _round_to(trans_code, dtype)
 
 
 def decode_pose_direct(
@@ -444,13 +474,15 @@ def decode_pose_direct(
     rot_dim = _check_rotation_repr(rotation_repr)
     if validate:
         rot_code, trans_code, boxes, K = _check_code_inputs(rot_code, trans_code, boxes, K, rotation_repr)
+    dtype = K.dtype
+    rot_code, trans_code, boxes, K = _upcast(rot_code, trans_code, boxes, K)
     K = _expand_intrinsics(K, boxes.shape[0])
     R_m2c = quaternion_to_matrix(rot_code) if rot_dim == 4 else rotation_6d_to_matrix(rot_code)
     delta_u, delta_v, delta_z = trans_code.unbind(-1)
     bx, by, bw, bh = _box_centre_size(boxes)
     x, y = _backproject(K, bx + delta_u * bw, by + delta_v * bh)
     z = torch.exp(delta_z.clamp(-_DEPTH_CODE_CLIP, _DEPTH_CODE_CLIP))
-    return R_m2c, torch.stack([x * z, y * z, z], dim=-1)
+    return _round_to(R_m2c, dtype), _round_to(torch.stack([x * z, y * z, z], dim=-1), dtype)
 
 
 class PoseCoder:
