@@ -275,6 +275,45 @@ class TestSymmetricPointMatchingLoss:
         for a, b in zip(full, chunked, strict=True):
             torch.testing.assert_close(a, b)
 
+    def test_the_minimum_over_symmetries_and_its_gradient_match_a_full_sweep(self):
+        # Reference: every symmetry's point-matching loss with autograd, then the minimum.
+        points, sym = four_fold_points(3)
+        R_gt, t_gt = random_poses(3)
+        R, t = (x.clone().requires_grad_() for x in random_poses(3, seed=7))
+        counts = torch.tensor([4, 2, 1])
+        loss = symmetric_point_matching_loss(R, t, R_gt, t_gt, points, sym, counts, reduction="sum")
+        dR, dt = torch.autograd.grad(loss, (R, t))
+        R2, t2 = (x.detach().clone().requires_grad_() for x in (R, t))
+        per_sym = torch.stack([point_matching_loss(R2, t2, R_gt @ sym[:, k, :3, :3],
+                                                   (R_gt @ sym[:, k, :3, 3:]).squeeze(-1) + t_gt, points,
+                                                   reduction="none") for k in range(4)], dim=1)
+        per_sym = torch.where(torch.arange(4) < counts[:, None], per_sym, torch.full_like(per_sym, math.inf))
+        reference = per_sym.amin(dim=1).sum()
+        dR2, dt2 = torch.autograd.grad(reference, (R2, t2))
+        torch.testing.assert_close(loss, reference, atol=1e-12, rtol=0)
+        torch.testing.assert_close(dR, dR2, atol=1e-12, rtol=0)
+        torch.testing.assert_close(dt, dt2, atol=1e-12, rtol=0)
+
+    def test_backward_keeps_one_posed_copy_of_the_points_not_one_per_symmetry(self):
+        # 72 symmetries (a sampled axis with a flip): what autograd saves stays O(N P), not O(N S P).
+        n, num_points, num_sym = 4, 500, 72
+        points = torch.rand(n, num_points, 3, dtype=F64) * 0.1
+        turns = [torch.eye(4, dtype=F64)] + [torch.eye(4, dtype=F64) for _ in range(num_sym - 1)]
+        for k in range(1, num_sym):
+            turns[k][:3, :3] = rot_z(2 * math.pi * k / num_sym)
+        sym = torch.stack(turns)[None].expand(n, -1, -1, -1)
+        R_gt, t_gt = random_poses(n)
+        R, t = (x.clone().requires_grad_() for x in random_poses(n, seed=8))
+        saved = []
+
+        def pack(x):
+            saved.append(x.numel())
+            return x
+
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda x: x):
+            symmetric_point_matching_loss(R, t, R_gt, t_gt, points, sym)
+        assert max(saved) <= n * num_points * 3 and sum(saved) < 20 * n * num_points * 3, (max(saved), sum(saved))
+
     def test_empty_is_zero_with_grad(self):
         R, t, R_gt, t_gt = empty_inputs()
         pts = torch.zeros(0, 5, 3, dtype=F64)

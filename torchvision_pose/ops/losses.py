@@ -130,22 +130,27 @@ def _symmetric_discrete(
 ) -> Tensor:
     """Minimum over symmetries ``k`` of the point-matching loss against ``T_gt S_k``; ``(N,)``."""
     n, num_sym = symmetries.shape[:2]
-    # T_gt S_k = (R_gt S_R, R_gt S_t + t_gt): the symmetry acts in the model frame.
-    R_k = R_gt.unsqueeze(1) @ symmetries[..., :3, :3]
-    t_k = (R_gt.unsqueeze(1) @ symmetries[..., :3, 3:]).squeeze(-1) + t_gt.unsqueeze(1)
-    per_sym = []
-    step = max(1, _CHUNK_ELEMENTS // max(1, n * points.shape[1] * 3))
-    for start in range(0, num_sym, step):
-        R_c, t_c = R_k[:, start : start + step], t_k[:, start : start + step]
-        x_gt = points.unsqueeze(1) @ R_c.transpose(-1, -2) + t_c.unsqueeze(-2)  # (N, s, P, 3)
-        per_sym.append(_smooth_l1(x_pred.unsqueeze(1).expand_as(x_gt), x_gt, beta).mean(dim=(-1, -2)))
-    losses = torch.cat(per_sym, dim=1) if per_sym else x_pred.new_zeros(n, 0)
-    losses = torch.where(valid, losses, torch.full_like(losses, float("inf")))
     if num_sym == 0:
         # Every row takes the nearest-point loss instead; keep the result in the graph.
         return x_pred.sum(dim=(-1, -2)) * 0
-    best = losses.amin(dim=1)
-    # Rows without a valid symmetry are inf here; the caller replaces them by the nearest-point loss.
+    # T_gt S_k = (R_gt S_R, R_gt S_t + t_gt): the symmetry acts in the model frame.
+    R_k = R_gt.unsqueeze(1) @ symmetries[..., :3, :3]
+    t_k = (R_gt.unsqueeze(1) @ symmetries[..., :3, 3:]).squeeze(-1) + t_gt.unsqueeze(1)
+    # The minimum's gradient reaches its symmetry alone, so the sweep over k only chooses it: without
+    # gradient and in chunks, it keeps O(N P) memory for backward instead of all N S P 3 posed points.
+    with torch.no_grad():
+        per_sym = []
+        step = max(1, _CHUNK_ELEMENTS // max(1, n * points.shape[1] * 3))
+        for start in range(0, num_sym, step):
+            R_c, t_c = R_k[:, start : start + step], t_k[:, start : start + step]
+            x_gt = points.unsqueeze(1) @ R_c.transpose(-1, -2) + t_c.unsqueeze(-2)  # (N, s, P, 3)
+            per_sym.append(_smooth_l1(x_pred.unsqueeze(1).expand_as(x_gt), x_gt, beta).mean(dim=(-1, -2)))
+        losses = torch.where(valid, torch.cat(per_sym, dim=1), torch.full_like(valid, float("inf"), dtype=x_pred.dtype))
+        best_k = losses.argmin(dim=1)  # the first of tied symmetries
+    rows = torch.arange(n, device=x_pred.device)
+    x_best = _transform(R_k[rows, best_k], t_k[rows, best_k], points)
+    best = _smooth_l1(x_pred, x_best, beta).mean(dim=(-1, -2))
+    # Rows without a valid symmetry: the caller replaces them by the nearest-point loss.
     return torch.where(valid.any(dim=1), best, torch.zeros_like(best))
 
 
