@@ -220,6 +220,12 @@ class TestConstantPosePredictor:
             ConstantPosePredictor(rot, trans)
         ConstantPosePredictor(torch.tensor([[0.0] * 4, [1.0, 0, 0, 0]]), torch.zeros(2, 3))  # row 0 unchecked
 
+    def test_a_single_row_is_the_background_alone(self):
+        # Row 0 is never used: one row would give every RoI the background's code.
+        with pytest.raises(ValueError, match=r"rot_codes must have a row per label, the background's \(row 0, never "
+                                             r"used\) and one per object: at least 2 rows, instead got 1"):
+            ConstantPosePredictor(torch.zeros(1, 6), torch.zeros(1, 3))
+
     def test_integer_codes_are_a_type_error(self):
         with pytest.raises(TypeError, match="rot_codes must be a floating-point tensor, instead got dtype torch.int64"):
             ConstantPosePredictor(torch.ones(2, 4, dtype=torch.long), torch.zeros(2, 3))

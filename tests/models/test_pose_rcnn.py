@@ -458,6 +458,12 @@ class TestAddPoseHead:
         with torch.no_grad():
             assert torch.equal(all_levels(img, intrinsics=camera())[0]["boxes"], expected["boxes"])
 
+    def test_a_half_precision_detector_keeps_float32_geometry(self, objects):
+        model = add_pose_head(torchvision_detector().to(torch.bfloat16), objects)
+        assert model.roi_heads.pose_predictor.rot_pred.weight.dtype == torch.bfloat16
+        assert model.objects.points.dtype == model.objects.ref_sizes.dtype == torch.float32
+        assert objects.points.dtype == torch.float32 and model.objects is not objects
+
     def test_copy_or_share(self, objects):
         detector = torchvision_detector()
         copied = add_pose_head(detector, objects)

@@ -456,6 +456,36 @@ class TestPoseRoIHeads:
         with pytest.raises(error, match=match):
             make_heads(objects, **kwargs)
 
+    def test_a_box_predictor_for_other_classes_is_refused(self, objects):
+        # A detection labelled beyond the objects would index past them when its pose is decoded.
+        heads = make_heads(objects)
+        with pytest.raises(ValueError, match=r"box_predictor must score len\(objects\) \+ 1 = 3 classes \(label k \+ 1 "
+                                             r"is object k\), instead got 5"):
+            PoseRoIHeads(heads.box_roi_pool, heads.box_head, FastRCNNPredictor(32, 5), 0.5, 0.5, 32, 0.25, None, 0.0,
+                         0.5, 5, pose_roi_pool=heads.pose_roi_pool, pose_head=heads.pose_head,
+                         pose_predictor=heads.pose_predictor, objects=objects)
+
+    def test_a_one_row_predictor_must_be_class_agnostic(self, objects):
+        class OneRow(torch.nn.Module):  # a per-class predictor holding only the background's row
+            rotation_dim, num_outputs, class_agnostic = 4, 1, False
+
+            def forward(self, x):
+                return torch.ones(x.shape[0], 1, 4), torch.zeros(x.shape[0], 1, 3)
+
+        with pytest.raises(ValueError, match=r"pose_predictor predicts 1 code per RoI but is not class-agnostic"):
+            make_heads(objects, pose_predictor=OneRow())
+        make_heads(objects, pose_predictor=PosePredictor(16, objects.num_classes, class_agnostic=True))
+
+    def test_the_heads_own_their_objects(self, objects):
+        # Two heads built from one set: moving or loading one leaves the other and the caller's set.
+        a, b = make_heads(objects), make_heads(objects)
+        assert a.objects is not objects and a.objects is not b.objects
+        a.double()
+        assert b.objects.points.dtype == objects.points.dtype == torch.float32
+        with torch.no_grad():
+            a.objects.ref_sizes.mul_(2)
+        torch.testing.assert_close(b.objects.ref_sizes, objects.ref_sizes)
+
     def test_from_roi_heads_keeps_settings(self, objects):
         base = make_heads(objects, pose_roi_pool=None, pose_head=None, pose_predictor=None)
         heads = PoseRoIHeads.from_roi_heads(

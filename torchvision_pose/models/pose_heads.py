@@ -310,6 +310,9 @@ class ConstantPosePredictor(nn.Module):
             if not bool(torch.isfinite(codes).all()):
                 raise ValueError(f"{name} must be finite, instead got {int((~torch.isfinite(codes)).sum())} "
                                  f"non-finite values")
+        if rot_codes.shape[0] < 2:
+            raise ValueError(f"rot_codes must have a row per label, the background's (row 0, never used) and one per "
+                             f"object: at least 2 rows, instead got {rot_codes.shape[0]}")
         # Decoding trusts the predictor's codes (no per-RoI check): refuse one that is no rotation.
         _check_rotation_code(rot_codes[1:], "quat" if rot_codes.shape[1] == 4 else "6d", "rot_codes", first_row=1)
         self.rotation_dim = int(rot_codes.shape[1])

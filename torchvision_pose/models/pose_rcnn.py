@@ -60,7 +60,7 @@ from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
 from torchvision_pose._checks import check_boxes, check_device, check_intrinsics, check_tensor
 from torchvision_pose.models.pose_heads import BoxOnlyPosePredictor, PoseHead, PosePredictor
-from torchvision_pose.models.roi_heads import PoseRoIHeads, check_pose_targets
+from torchvision_pose.models.roi_heads import PoseRoIHeads, _box_predictor_classes, check_pose_targets
 from torchvision_pose.models.transform import PoseRCNNTransform
 from torchvision_pose.objects import ObjectSet
 from torchvision_pose.ops import AllLevelsRoIAlign, PoseCoder
@@ -114,11 +114,6 @@ def _resolve_num_classes(objects: ObjectSet, num_classes: Optional[int]) -> int:
             f"instead got {num_classes}"
         )
     return objects.num_classes
-
-
-def _box_predictor_classes(box_predictor: nn.Module) -> Optional[int]:
-    cls_score = getattr(box_predictor, "cls_score", None)
-    return cls_score.out_features if isinstance(cls_score, nn.Linear) else None
 
 
 def _build_pose_branch(
@@ -718,10 +713,13 @@ def add_pose_head(
     transform = PoseRCNNTransform.from_transform(model.transform)
     new = PoseRCNN._from_parts(backbone, model.rpn, roi_heads, transform)
     new.train(model.training)
-    # The new branch follows the detector's device and dtype.
+    # The new branch follows the detector's device and dtype; the objects' geometry is never in
+    # half precision (decoding and the losses run in at least float32).
     ref = next(iter(model.parameters()), None)
     if ref is not None:
         new.roi_heads.to(device=ref.device, dtype=ref.dtype)
+        if ref.dtype in (torch.float16, torch.bfloat16):
+            new.roi_heads.objects.float()
     return new
 
 

@@ -14,6 +14,7 @@ for inference. Poses are ``R_m2c`` ``(N, 3, 3)`` and ``t_m2c`` ``(N, 3)`` in met
 """
 
 import contextlib
+import copy
 from typing import Any, Optional
 
 import torch
@@ -74,6 +75,12 @@ def _check_non_negative(value: object, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
         raise ValueError(f"{name} must be a non-negative number, instead got {value!r}")
     return float(value)
+
+
+def _box_predictor_classes(box_predictor: nn.Module) -> Optional[int]:
+    """The number of classes a torchvision-style box predictor scores (its ``cls_score``), if known."""
+    cls_score = getattr(box_predictor, "cls_score", None)
+    return cls_score.out_features if isinstance(cls_score, nn.Linear) else None
 
 
 def _select_class(codes: Tensor, labels: Tensor) -> Tensor:
@@ -568,7 +575,16 @@ class PoseRoIHeads(RoIHeads):
                 f"pose_predictor.rotation_dim must match pose_coder.rotation_dim ({pose_coder.rotation_dim}, "
                 f"rotation_repr={pose_coder.rotation_repr!r}), instead got {predictor_dim}"
             )
+        given_classes = _box_predictor_classes(box_predictor) if pose_predictor is not None else None
+        if given_classes is not None and given_classes != objects.num_classes:
+            # A detected label beyond the objects would index past them when its pose is decoded.
+            raise ValueError(f"box_predictor must score len(objects) + 1 = {objects.num_classes} classes (label k + 1 "
+                             f"is object k), instead got {given_classes}")
         num_outputs = getattr(pose_predictor, "num_outputs", None)
+        if num_outputs == 1 and not getattr(pose_predictor, "class_agnostic", True):
+            raise ValueError("pose_predictor predicts 1 code per RoI but is not class-agnostic (its row 0 is the "
+                             "background's): give it a row per label, len(objects) + 1 = "
+                             f"{objects.num_classes}, or make it class-agnostic")
         if num_outputs is not None and num_outputs not in (1, objects.num_classes):
             # A per-class predictor indexed by label needs a row for every label, the background's
             # (0) included: one short would only fail when the highest label is detected.
@@ -587,7 +603,9 @@ class PoseRoIHeads(RoIHeads):
         self.pose_roi_pool = pose_roi_pool
         self.pose_head = pose_head
         self.pose_predictor = pose_predictor
-        self.objects = objects
+        # The heads' own copy: a set shared with the caller or another model would follow the other's
+        # .to(), .double() and load_state_dict.
+        self.objects = copy.deepcopy(objects) if isinstance(objects, ObjectSet) else objects
         # The coder is stateless but for its representation, parameterization and depth prior;
         # keeping only the strings lets a scripted copy (which drops plain Python attributes) rebuild it.
         self.rotation_repr: str = pose_coder.rotation_repr
