@@ -822,6 +822,29 @@ class TestPredictPoses:
             for key in ("rotations", "quaternions", "translations"):
                 torch.testing.assert_close(g[key], o[key], atol=1e-5, rtol=1e-4)
 
+    def test_a_model_in_training_is_run_in_eval_mode_and_left_as_it_was(self, objects):
+        # In train mode the non-local block's BatchNorm would learn statistics from the given boxes.
+        torch.manual_seed(0)
+        model = tiny_model(objects).eval()
+        imgs, box, label = images(1), [torch.tensor([[10.0, 10.0, 40.0, 50.0]])], [torch.tensor([1])]
+        expected = model.predict_poses(imgs, box, label, camera())[0]
+        model.train()
+        stats = {k: v.clone() for k, v in model.state_dict().items() if "running" in k or "num_batches" in k}
+        got = model.predict_poses(imgs, box, label, camera())[0]
+        assert model.training and all(m.training for m in model.modules())
+        assert stats and all(torch.equal(model.state_dict()[k], v) for k, v in stats.items())
+        torch.testing.assert_close(got["translations"], expected["translations"])
+
+    def test_decoding_under_autocast_uses_the_exact_boxes(self, objects):
+        # The box-only pose depends on the box alone: bfloat16 features must not round it.
+        model = tiny_model(objects, box_only_pose=True).eval()
+        imgs, label = images(1), [torch.tensor([1])]
+        box = [torch.tensor([[101.3, 20.7, 127.9, 47.1]])]
+        exact = model.predict_poses(imgs, box, label, camera())[0]
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            rounded = model.predict_poses(imgs, box, label, camera())[0]
+        torch.testing.assert_close(rounded["translations"], exact["translations"], atol=1e-5, rtol=1e-5)
+
     def test_float64_boxes_give_the_float32_poses(self, objects):
         model = tiny_model(objects).eval()
         imgs, box, label = images(1), torch.tensor([[10.0, 10.0, 40.0, 50.0]]), [torch.tensor([1])]

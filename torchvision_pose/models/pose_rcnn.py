@@ -551,7 +551,9 @@ class PoseRCNN(FasterRCNN):
 
         Runs the backbone and the pose branch (no RPN, no box head) on ``boxes``, e.g. ground-truth
         boxes (to measure the pose head apart from detection) or another detector's output. Runs
-        in the model's current mode without gradients; call ``model.eval()`` first for inference.
+        without gradients and in eval mode, also when called on a model in training (which it is
+        again afterwards): in train mode the transform would pick a random training size and the
+        BatchNorm layers would update their statistics from these boxes.
 
         Args:
             images: ``C x H x W`` float images in ``[0, 1]``.
@@ -595,19 +597,31 @@ class PoseRCNN(FasterRCNN):
                 raise ValueError(f"labels[{i}] must have shape ({b.shape[0]},), instead got {tuple(lab.shape)}")
             self.objects.check_labels(lab, f"labels[{i}]")
             targets[i]["boxes"] = b
+        was_training = self.training
+        self.eval()
+        try:
+            return self._predict_poses(images, boxes, labels, targets)
+        finally:
+            self.train(was_training)
+
+    @torch.jit.unused
+    def _predict_poses(self, images: list[Tensor], boxes: list[Tensor], labels: list[Tensor],
+                       targets: list[dict[str, Tensor]]) -> list[dict[str, Tensor]]:
         with torch.no_grad():
             images_list, targets = self.transform(images, targets)
             features = self.backbone(images_list.tensors)
             if isinstance(features, Tensor):
                 features = OrderedDict([("0", features)])
             rh = self.roi_heads
-            # in the features' dtype: roi_align takes no float64 boxes for float32 features
+            # The pooler gets the boxes in the features' dtype (roi_align takes no float64 boxes for
+            # float32 features); decoding gets them in at least float32 (bfloat16 features under
+            # autocast would round a box at x = 300 to 2 px).
             dtype = next(iter(features.values())).dtype
-            resized = [t["boxes"].to(dtype) for t in targets]
-            pooled = rh.pose_roi_pool(features, resized, images_list.image_sizes)
+            pooled = rh.pose_roi_pool(features, [t["boxes"].to(dtype) for t in targets], images_list.image_sizes)
             rot_codes, trans_codes = rh.pose_predictor(rh.pose_head(pooled))
+            exact = [t["boxes"].to(torch.promote_types(t["boxes"].dtype, torch.float32)) for t in targets]
             Rs, qs, ts = rh._pose_inference(
-                rot_codes, trans_codes, resized, list(labels), [t["intrinsics"] for t in targets]
+                rot_codes, trans_codes, exact, list(labels), [t["intrinsics"] for t in targets]
             )
         return [
             {"boxes": b, "labels": lab, "rotations": R, "quaternions": q, "translations": t}
