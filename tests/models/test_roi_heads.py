@@ -264,6 +264,37 @@ class TestPosercnnInference:
         torch.testing.assert_close(q[0].norm(dim=1), torch.ones(6))
         assert (q[0][:, 0] >= 0).all()
 
+    def test_bad_input_is_named(self):
+        # Label 0 indexed the last object's reference size (ref_sizes[-1]); lists of other lengths
+        # were cut to the shortest by zip.
+        objects, coder = make_objects(), PoseCoder()
+        box, K = [torch.tensor([[10.0, 10.0, 50.0, 40.0]])], [camera()]
+        rot, trans = torch.ones(1, 3, 4), torch.zeros(1, 3, 3)
+        with pytest.raises(ValueError, match=r"labels must be in \[1, 2\] \(the object set's labels\), instead got "
+                                             r"values in \[0, 0\]"):
+            posercnn_inference(rot, trans, box, [torch.tensor([0])], K, objects, coder)
+        with pytest.raises(ValueError, match=r"one entry per image each, instead got lengths boxes 1, labels 1, "
+                                             r"intrinsics 2"):
+            posercnn_inference(rot, trans, box, [torch.tensor([1])], K * 2, objects, coder)
+        with pytest.raises(ValueError, match=r"rot_codes must have shape \(2, K, D\), one row per RoI of all images, "
+                                             r"instead got \(1, 3, 4\)"):
+            posercnn_inference(rot, trans, box * 2, [torch.tensor([1])] * 2, K * 2, objects, coder)
+        with pytest.raises(ValueError, match=r"gt_labels \(of the matched RoIs\) must be in \[1, 2\]"):
+            posercnn_loss(rot, trans, box, K, [torch.eye(3)[None]], [torch.tensor([[0.0, 0, 1]])],
+                          [torch.tensor([0])], [torch.tensor([0])], objects, coder)
+        with pytest.raises(ValueError, match=r"instead got lengths proposals 1, intrinsics 1, gt_rotations 1, "
+                                             r"gt_translations 1, gt_labels 1, pose_matched_idxs 2"):
+            posercnn_loss(rot, trans, box, K, [torch.eye(3)[None]], [torch.tensor([[0.0, 0, 1]])],
+                          [torch.tensor([1])], [torch.tensor([0])] * 2, objects, coder)
+        R, _, _ = posercnn_inference(rot, trans, box, [torch.tensor([0])], K, objects, coder, validate=False)
+        assert R[0].shape == (1, 3, 3)  # unchecked, as the heads call it
+
+    def test_heads_refuse_targets_for_other_images(self, objects):
+        heads = make_heads(objects).eval()
+        with pytest.raises(ValueError, match=r"targets must have one entry per image \(2 proposal lists\), instead "
+                                             r"got 1"):
+            heads(features(), [torch.tensor([[1.0, 1, 20, 20]])] * 2, [(H, W)] * 2, [{"intrinsics": camera()}])
+
     def test_no_detections(self):
         objects = make_objects()
         R, q, t = posercnn_inference(

@@ -83,6 +83,18 @@ def _box_predictor_classes(box_predictor: nn.Module) -> Optional[int]:
     return cls_score.out_features if isinstance(cls_score, nn.Linear) else None
 
 
+def _check_per_image(lists: dict[str, list[Tensor]], codes: dict[str, Tensor], num_rois: int) -> None:
+    """One entry per image in every list, and one code row per RoI (``num_rois``, summed over images)."""
+    lengths = {name: len(value) for name, value in lists.items()}
+    if len(set(lengths.values())) > 1:
+        raise ValueError("the per-image lists must have one entry per image each, instead got lengths "
+                         + ", ".join(f"{name} {n}" for name, n in lengths.items()))
+    for name, value in codes.items():
+        if value.dim() != 3 or value.shape[0] != num_rois:
+            raise ValueError(f"{name} must have shape ({num_rois}, K, D), one row per RoI of all images, instead got "
+                             f"{tuple(value.shape)}")
+
+
 def _select_class(codes: Tensor, labels: Tensor) -> Tensor:
     """``(R, K, D)`` per-class codes -> ``(R, D)`` codes of each RoI's label (``K = 1``: shared)."""
     if codes.shape[1] == 1:
@@ -123,6 +135,7 @@ def posercnn_loss(
     corner_weight: float = 1.0,
     point_beta: float = 0.01,
     corner_beta: float = 0.01,
+    validate: bool = True,
 ) -> Tensor:
     """The pose loss of the positive RoIs of a batch, on decoded poses (the paper's Sec. "Loss").
 
@@ -160,6 +173,8 @@ def posercnn_loss(
         point_weight, corner_weight: weights of the point and the corner terms.
         point_beta: smooth-L1 transition of the point terms, metres.
         corner_beta: smooth-L1 transition of the corner term, in RoI sizes.
+        validate: check that the per-image lists match, the codes have a row per RoI and the
+            matched labels are objects' (``False``, as :class:`PoseRoIHeads` calls it, skips this).
 
     Returns:
         a scalar tensor.
@@ -175,7 +190,14 @@ def posercnn_loss(
         torch.Size([])
     """
     point_term, corner_term = _check_pose_loss(loss)
+    if validate:
+        _check_per_image({"proposals": proposals, "intrinsics": intrinsics, "gt_rotations": gt_rotations,
+                          "gt_translations": gt_translations, "gt_labels": gt_labels,
+                          "pose_matched_idxs": pose_matched_idxs},
+                         {"rot_codes": rot_codes, "trans_codes": trans_codes}, sum(p.shape[0] for p in proposals))
     labels = torch.cat([gl[idx] for gl, idx in zip(gt_labels, pose_matched_idxs)], dim=0)
+    if validate:
+        objects.check_labels(labels, "gt_labels (of the matched RoIs)")
     if labels.numel() == 0:
         # No positive RoI (e.g. images without objects): an exact zero that stays in the graph.
         return rot_codes.sum() * 0 + trans_codes.sum() * 0
@@ -262,6 +284,7 @@ def posercnn_inference(
     intrinsics: list[Tensor],
     objects: ObjectSet,
     pose_coder: PoseCoder,
+    validate: bool = True,
 ) -> tuple[list[Tensor], list[Tensor], list[Tensor]]:
     """Decode the pose codes of the detections into poses, per image.
 
@@ -277,6 +300,8 @@ def posercnn_inference(
         intrinsics: per image, ``K`` ``(3, 3)``.
         objects: the object set (its ``ref_sizes`` set the depth prior).
         pose_coder: the decoder of the codes.
+        validate: check that the per-image lists match, the codes have a row per detection and the
+            labels are objects' (``False``, as :class:`PoseRoIHeads` calls it, skips this).
 
     Returns:
         ``(rotations, quaternions, translations)``, lists over images of ``R_m2c`` ``(R_i, 3, 3)``
@@ -292,8 +317,13 @@ def posercnn_inference(
         >>> R[0].shape, q[0].shape, t[0].shape
         (torch.Size([1, 3, 3]), torch.Size([1, 4]), torch.Size([1, 3]))
     """
+    if validate:
+        _check_per_image({"boxes": boxes, "labels": labels, "intrinsics": intrinsics},
+                         {"rot_codes": rot_codes, "trans_codes": trans_codes}, sum(b.shape[0] for b in boxes))
     dtype = _geometry_dtype(rot_codes)
     all_labels = torch.cat(labels, dim=0)
+    if validate:
+        objects.check_labels(all_labels, "labels")
     all_boxes = torch.cat(boxes, dim=0).to(dtype)
     K = _per_roi_intrinsics(intrinsics, boxes, dtype)
     ref = objects.ref_sizes[all_labels - 1].to(dtype)
@@ -751,6 +781,7 @@ class PoseRoIHeads(RoIHeads):
             corner_weight=self.pose_corner_weight,
             point_beta=self.pose_point_beta,
             corner_beta=self.pose_corner_beta,
+            validate=False,
         )
 
     @torch.jit.ignore
@@ -764,7 +795,7 @@ class PoseRoIHeads(RoIHeads):
     ) -> tuple[list[Tensor], list[Tensor], list[Tensor]]:
         return posercnn_inference(
             rot_codes, trans_codes, boxes, labels, intrinsics, self.objects,
-            PoseCoder(self.rotation_repr, self.pose_parameterization, self.pose_depth_prior),
+            PoseCoder(self.rotation_repr, self.pose_parameterization, self.pose_depth_prior), validate=False,
         )
 
     def forward(
@@ -790,16 +821,19 @@ class PoseRoIHeads(RoIHeads):
             ``scores`` (+ ``masks``, ``keypoints``) and ``rotations``, ``quaternions``,
             ``translations``, and an empty loss dict.
         """
+        if targets is not None and len(targets) != len(proposals):
+            raise ValueError(f"targets must have one entry per image ({len(proposals)} proposal lists), instead got "
+                             f"{len(targets)}")
         if self.training and targets is not None:
             for t in targets:
                 floating_point_types = (torch.float, torch.double, torch.half)
                 if t["boxes"].dtype not in floating_point_types:
-                    raise TypeError(f"target boxes must of float type, instead got {t['boxes'].dtype}")
+                    raise TypeError(f"target boxes must be of float type, instead got {t['boxes'].dtype}")
                 if not t["labels"].dtype == torch.int64:
-                    raise TypeError(f"target labels must of int64 type, instead got {t['labels'].dtype}")
+                    raise TypeError(f"target labels must be of int64 type, instead got {t['labels'].dtype}")
                 if self.has_keypoint():
                     if not t["keypoints"].dtype == torch.float32:
-                        raise TypeError(f"target keypoints must of float type, instead got {t['keypoints'].dtype}")
+                        raise TypeError(f"target keypoints must be of float type, instead got {t['keypoints'].dtype}")
 
         if self.training:
             proposals, matched_idxs, labels, regression_targets = self.select_training_samples(proposals, targets)
