@@ -72,8 +72,9 @@ class PoseHead(nn.Module):
         resolution: spatial size ``S`` of the pooled features (``pose_roi_pool.output_size``).
         non_local: insert the non-local block (``False`` is the paper's ablation without
             self-attention; the block's parameters are then absent, and the ``non_local_*``
-            options below must keep their defaults).
-        non_local_channels: ``inter_channels`` of the non-local block.
+            options below but ``non_local_channels`` must keep their defaults).
+        non_local_channels: ``inter_channels`` of the non-local block; ignored without it, so that
+            one set of model arguments builds both arms of the ablation (as the benchmark's do).
         non_local_mode: ``"embedded_gaussian"`` | ``"dot_product"`` | ``"gaussian"``.
         non_local_sub_sample: 2x2 max-pool the non-local keys and values.
         non_local_scale: scale the non-local affinities by ``1 / sqrt(d)``, ``d`` =

@@ -331,7 +331,12 @@ class PoseRCNN(FasterRCNN):
         non_local_scale: divide the non-local affinities by ``sqrt(non_local_channels)``
             (default ``False``, the paper's formula; see :class:`~torchvision_pose.ops.NonLocalBlock2d`).
         pose_head_channels: channels of the head's strided convolutions.
-        pose_representation_size: the head's output length.
+        pose_representation_size: the head's output length. ``non_local_channels``,
+            ``pose_head_channels`` and ``pose_representation_size`` size the default head only:
+            they are ignored with a given ``pose_head``, with ``box_only_pose`` and (the first)
+            with ``non_local=False``, so that one set of arguments builds every variant (the
+            options that would change a given head's function, ``non_local_scale``,
+            ``pose_roi_output_size``, are refused there instead).
         class_agnostic_pose: one pose code for all classes instead of one per class (the default
             predictor's; a given ``pose_predictor`` must then be class-agnostic itself).
         box_only_pose: the box-only baseline (:class:`BoxOnlyPosePredictor`, no learned pose).
