@@ -101,7 +101,8 @@ def _objects():
 @pytest.mark.parametrize("call, match", [
     # bool is an int subclass: each of these took True as 1 before.
     (lambda: PoseEvaluator(_objects(), image_width=True), r"image_width must be a positive integer, instead got True"),
-    (lambda: evaluate(None, [], _objects(), batch_size=True), r"batch_size must be a positive integer, instead got True"),
+    (lambda: evaluate(None, [], _objects(), batch_size=True),
+     r"batch_size must be a positive integer, instead got True"),
     (lambda: BOPDataset(".", "test", min_visib_fract=True),
      r"min_visib_fract must be a number in \[0, 1\], instead got True"),
     (lambda: evaluate_checkpoint("model.pt", "out", score_threshold=True),

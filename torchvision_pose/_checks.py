@@ -29,6 +29,13 @@ def is_integer(value: object) -> bool:
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
 
 
+def check_positive_int(value: object, name: str) -> int:
+    """An integer > 0 (a channel count, a size), not a ``bool``, as an ``int``."""
+    if not is_integer(value) or value <= 0:  # type: ignore[operator]
+        raise ValueError(f"{name} must be a positive int, instead got {value!r}")
+    return int(value)  # type: ignore[arg-type]
+
+
 def check_positive(value: object, name: str) -> float:
     """A finite number > 0 (a threshold, a limit), as a ``float``."""
     if not is_real_number(value) or not 0 < value < math.inf:  # type: ignore[operator]

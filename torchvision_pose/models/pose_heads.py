@@ -18,28 +18,17 @@ import torch
 from torch import Tensor, nn
 from torchvision.ops.misc import Conv2dNormActivation
 
+from torchvision_pose._checks import check_positive_int as _check_positive_int
 from torchvision_pose.ops import NonLocalBlock2d
-from torchvision_pose.ops.pose_coder import _check_rotation_code
+from torchvision_pose.ops.pose_coder import _check_rotation_code, _identity_rotation_code
 
 __all__ = ["PoseHead", "PosePredictor", "BoxOnlyPosePredictor", "ConstantPosePredictor"]
-
-
-def _check_positive_int(value: object, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-        raise ValueError(f"{name} must be a positive int, instead got {value!r}")
-    return value
 
 
 def _check_rotation_dim(rotation_dim: object) -> int:
     if rotation_dim not in (4, 6) or isinstance(rotation_dim, bool):
         raise ValueError(f"rotation_dim must be 4 (quaternion) or 6 (6D), instead got {rotation_dim!r}")
     return int(rotation_dim)  # type: ignore[arg-type]
-
-
-def _identity_rotation_code(rotation_dim: int) -> list[float]:
-    # The identity's code: (1, 0, 0, 0) as a wxyz quaternion, its first two columns for 6D (an
-    # all-zero 6D code is no rotation, see PoseCoder.box_only_code).
-    return [1.0, 0.0, 0.0, 0.0] if rotation_dim == 4 else [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
 
 
 class PoseHead(nn.Module):

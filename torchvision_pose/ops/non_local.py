@@ -11,6 +11,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+from torchvision_pose._checks import check_positive_int as _check_positive_int
+
 __all__ = ["NonLocalBlock2d"]
 
 _MODES = ("embedded_gaussian", "dot_product", "gaussian")
@@ -55,12 +57,6 @@ def _positions(x: Tensor) -> Tensor:
     without detections); ``(-1, C, H * W)`` resolves to 0 rows."""
     _, c, h, w = x.shape
     return x.reshape(-1, c, h * w)
-
-
-def _check_positive_int(value: object, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-        raise ValueError(f"{name} must be a positive int, instead got {value!r}")
-    return value
 
 
 class NonLocalBlock2d(nn.Module):

@@ -116,6 +116,12 @@ def _round_to(x: Tensor, dtype: torch.dtype) -> Tensor:
     return x.clamp(-big, big).to(dtype)
 
 
+def _identity_rotation_code(rotation_dim: int) -> list[float]:
+    """The identity's rotation code: ``(1, 0, 0, 0)`` as a wxyz quaternion (``rotation_dim`` 4),
+    its first two columns ``(1, 0, 0, 0, 1, 0)`` in 6D (6; an all-zero 6D code is no rotation)."""
+    return [1.0, 0.0, 0.0, 0.0] if rotation_dim == 4 else [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
+
+
 def _check_depth_prior(depth_prior: object) -> str:
     if not isinstance(depth_prior, str) or depth_prior not in DEPTH_PRIORS:
         raise ValueError(f"depth_prior must be one of {DEPTH_PRIORS}, instead got {depth_prior!r}")
@@ -578,8 +584,8 @@ class PoseCoder:
         """
         if not isinstance(num_rois, int) or isinstance(num_rois, bool) or num_rois < 0:
             raise ValueError(f"num_rois must be a non-negative int, instead got {num_rois!r}")
-        identity = [1.0, 0.0, 0.0, 0.0] if self.rotation_dim == 4 else [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
-        rot = torch.tensor(identity, dtype=dtype, device=device).expand(num_rois, -1).clone()
+        identity = torch.tensor(_identity_rotation_code(self.rotation_dim), dtype=dtype, device=device)
+        rot = identity.expand(num_rois, -1).clone()
         trans = torch.zeros(num_rois, 3, dtype=rot.dtype, device=device)
         return rot, trans
 
