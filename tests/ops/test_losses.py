@@ -464,3 +464,12 @@ class TestCornerReprojectionLoss:
             corner_reprojection_loss(R, t, R, t, corners, boxes, K, min_depth_m=0.0)
         with pytest.raises(TypeError, match="K must have the same dtype as R_pred"):
             corner_reprojection_loss(R, t, R, t, corners, boxes, K.float())
+        # Values: a flat box divides by zero width (an inf loss before), K must be a camera.
+        flat = boxes.clone()
+        flat[1, 2] = flat[1, 0]
+        with pytest.raises(ValueError, match=r"boxes must have positive width and height .* at index 1"):
+            corner_reprojection_loss(R, t, R, t, corners, flat, K)
+        with pytest.raises(ValueError, match=r"K must have positive focal lengths"):
+            corner_reprojection_loss(R, t, R, t, corners, boxes, torch.diag(torch.tensor([0.0, 500.0, 1.0], dtype=F64)))
+        loss = corner_reprojection_loss(R, t, R, t, corners, flat, K, validate=False)  # the hot path's: unchecked
+        assert not torch.isfinite(loss)

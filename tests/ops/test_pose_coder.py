@@ -336,6 +336,14 @@ class TestPoseCoder:
             coder.encode(R, t[:-1], boxes, K, s)
         with pytest.raises(ValueError, match="t_m2c must place the object in front"):
             coder.encode(R, -t, boxes, K, s)
+        # At a wide field of view a point behind the image plane (z < 0) can still be in front of
+        # the RoI camera of a box at the image's edge (z_roi > 0): refused too, as the direct codes do.
+        wide = make_K(*CAMERAS["wide_fov"])
+        edge = torch.tensor([[600.0, 230.0, 640.0, 250.0]], dtype=torch.float64)  # the ray ~62 deg off the axis
+        behind = torch.tensor([[1.0, 0.0, -0.1]], dtype=torch.float64)
+        with pytest.raises(ValueError, match=r"t_m2c must place the object in front of the camera \(z > 0, and along "
+                                             r"the RoI ray\), instead got t_m2c = \[1.0, 0.0, -0.1\]"):
+            coder.encode(R[:1], behind, edge, wide, s[:1])
         with pytest.raises(ValueError, match="t_m2c must be finite"):
             coder.encode(R, t.clone().fill_(float("nan")), boxes, K, s)
         with pytest.raises(ValueError, match="K must have positive focal lengths"):

@@ -83,6 +83,17 @@ class TestMatrixToQuaternion:
         np.testing.assert_allclose(q.numpy(), q_ref, atol=1e-12)
         assert (q[:, 0] >= 0).all()
 
+    def test_a_matrix_a_little_off_a_rotation_gives_a_unit_quaternion(self):
+        # Within the input check's 1e-3 (rotations read from text files): unit norm, and near the
+        # rotation the matrix was perturbed from.
+        R = torch.from_numpy(Rotation.random(50, random_state=4).as_matrix())
+        noisy = R + 5e-4 * torch.from_numpy(np.random.default_rng(0).standard_normal((50, 3, 3)))
+        assert bool((rotation_matrix_to_quaternion(noisy).norm(dim=-1) - 1).abs().max() > 1e-5)  # Kornia's
+        q = matrix_to_quaternion(noisy)
+        torch.testing.assert_close(q.norm(dim=-1), torch.ones(50, dtype=torch.float64), atol=1e-12, rtol=0)
+        angle = rotation_angle(quaternion_to_matrix(q), R)
+        assert float(angle.max()) < 2e-3
+
     def test_convention_nonnegative_w(self):
         # Kornia returns w < 0 for 170 degrees about (1, 2, -3) / sqrt(14); the sign is flipped here.
         rvec = np.radians(170.0) * np.array([1.0, 2.0, -3.0]) / math.sqrt(14.0)
@@ -203,3 +214,6 @@ class TestRotationAngle:
             rotation_angle(torch.eye(3), torch.eye(3, dtype=torch.float64))
         with pytest.raises(TypeError, match=r"R2 must be on the same device as R1 \(cpu\), instead got meta"):
             rotation_angle(torch.eye(3), torch.eye(3, device="meta"))
+        with pytest.raises(ValueError, match=r"R2 must have a shape broadcastable against R1's \(2, 3, 3\), instead "
+                                             r"got \(3, 3, 3\)"):
+            rotation_angle(torch.eye(3).expand(2, 3, 3), torch.eye(3).expand(3, 3, 3))

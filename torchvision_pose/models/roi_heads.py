@@ -271,7 +271,7 @@ def _posercnn_loss(
     if corner_term:
         corners = objects.corners[cls].to(dtype)
         total = total + corner_weight * corner_reprojection_loss(
-            R_pred, t_pred, R_gt, t_gt, corners, boxes, K, beta=corner_beta
+            R_pred, t_pred, R_gt, t_gt, corners, boxes, K, beta=corner_beta, validate=False
         )
     return total
 

@@ -18,7 +18,7 @@ import torch.nn.functional as F
 from kornia.geometry.conversions import convert_points_from_homogeneous
 from torch import Tensor
 
-from torchvision_pose._checks import check_floating, check_shape
+from torchvision_pose._checks import check_boxes, check_floating, check_intrinsics, check_shape
 from torchvision_pose.ops.roi_camera import _box_centre_size, _check_like, _expand_intrinsics
 
 __all__ = ["point_matching_loss", "symmetric_point_matching_loss", "corner_reprojection_loss"]
@@ -278,6 +278,7 @@ def corner_reprojection_loss(
     reduction: str = "mean",
     *,
     min_depth_m: float = 0.01,
+    validate: bool = True,
 ) -> Tensor:
     r"""Smooth-L1 between the projected 3D-box corners of the prediction and of the ground truth.
 
@@ -295,6 +296,9 @@ def corner_reprojection_loss(
         beta: smooth-L1 transition, in units of the RoI size.
         reduction: ``"mean"`` | ``"sum"`` over RoIs, or ``"none"`` for ``(N,)``.
         min_depth_m: floor on the depth of the posed corners before the perspective divide.
+        validate: also check the values of ``boxes`` (positive width and height: they divide the
+            differences) and ``K`` (a camera); ``False`` skips these host-device syncs for a hot
+            path with known-good inputs (shapes and dtypes are checked either way).
 
     Returns:
         a scalar, or ``(N,)`` for ``reduction="none"``.
@@ -315,6 +319,9 @@ def corner_reprojection_loss(
     if K.dim() not in (2, 3) or (K.dim() == 3 and K.shape[0] != n):
         raise ValueError(f"K must have shape (3, 3) or ({n}, 3, 3), instead got {tuple(K.shape)}")
     _check_like(K, R_pred, "K", "R_pred")
+    if validate:
+        check_boxes(boxes, "boxes")
+        check_intrinsics(K, "K")
     _check_options(beta, reduction)
     if isinstance(min_depth_m, bool) or not isinstance(min_depth_m, (int, float)) or not min_depth_m > 0:
         raise ValueError(f"min_depth_m must be a positive number, instead got {min_depth_m!r}")

@@ -257,8 +257,8 @@ def encode_pose(
 
     Args:
         R_m2c: model -> camera rotations ``(N, 3, 3)``.
-        t_m2c: model origins in the camera frame ``(N, 3)``, metres; must lie in front of the RoI
-            camera (``z_roi > 0``).
+        t_m2c: model origins in the camera frame ``(N, 3)``, metres; must lie in front of the
+            camera (``z > 0``) and of the RoI camera (``z_roi > 0``).
         boxes: RoIs ``(N, 4)``, ``(x1, y1, x2, y2)`` pixels in ``K``'s frame.
         K: intrinsics ``(3, 3)`` shared by all RoIs, or ``(N, 3, 3)``.
         ref_size: per-RoI reference size ``s_ref`` ``(N,)``, metres.
@@ -298,10 +298,13 @@ def encode_pose(
 
     t_roi = (R_roi_t @ t_m2c.unsqueeze(-1)).squeeze(-1)
     x_r, y_r, z_r = t_roi.unbind(-1)
-    if validate and z_r.numel() and bool((z_r <= 0).any()):
-        i = int(torch.nonzero(z_r <= 0)[0])
+    # In front of the image plane (z > 0) and along the RoI ray (z_roi > 0): at a wide field of view
+    # the second can hold without the first, for a point behind the camera's image plane.
+    behind = (z_r <= 0) | (t_m2c[:, 2] <= 0)
+    if validate and z_r.numel() and bool(behind.any()):
+        i = int(torch.nonzero(behind)[0])
         raise ValueError(
-            "t_m2c must place the object in front of the camera (z > 0 along the RoI ray), instead "
+            "t_m2c must place the object in front of the camera (z > 0, and along the RoI ray), instead "
             f"got t_m2c = {t_m2c[i].tolist()} (z_roi = {z_r[i].item():.4g}) at index {i}"
         )
     _, _, rw, rh = _box_centre_size(boxes)

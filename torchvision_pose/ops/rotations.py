@@ -63,10 +63,12 @@ def matrix_to_quaternion(R: Tensor) -> Tensor:
     either). For a half turn (``w = 0``) both qualify and Kornia's choice is kept.
 
     Args:
-        R: rotation matrices ``(*, 3, 3)``; not checked for orthonormality here.
+        R: rotation matrices ``(*, 3, 3)``; not checked for orthonormality here. A matrix a little
+            off a rotation (rotations read from text files are, by about 1e-6) gives the unit
+            quaternion of Kornia's result, normalized.
 
     Returns:
-        quaternions ``(*, 4)``, scalar first, ``w >= 0``.
+        quaternions ``(*, 4)`` of unit norm, scalar first, ``w >= 0``.
 
     Example:
         >>> R = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
@@ -74,7 +76,7 @@ def matrix_to_quaternion(R: Tensor) -> Tensor:
         tensor([0.7071, 0.0000, 0.0000, 0.7071])
     """
     R = _check_input(R, ("*", 3, 3), "R")
-    q = rotation_matrix_to_quaternion(R)
+    q = torch.nn.functional.normalize(rotation_matrix_to_quaternion(R), dim=-1)
     # A constant sign per row: the flip moves no gradient through the comparison.
     sign = torch.where(q[..., :1] < 0, -torch.ones_like(q[..., :1]), torch.ones_like(q[..., :1]))
     return q * sign
@@ -164,6 +166,11 @@ def rotation_angle(R1: Tensor, R2: Tensor) -> Tensor:
     R1 = _check_input(R1, ("*", 3, 3), "R1")
     R2 = _check_input(R2, ("*", 3, 3), "R2")
     _check_like(R2, R1, "R2", "R1")
+    try:
+        torch.broadcast_shapes(R1.shape[:-2], R2.shape[:-2])
+    except RuntimeError:
+        raise ValueError(f"R2 must have a shape broadcastable against R1's {tuple(R1.shape)}, instead got "
+                         f"{tuple(R2.shape)}") from None
     R = R1.transpose(-1, -2) @ R2
     skew = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], dim=-1)
     sin = 0.5 * _safe_norm(skew)
