@@ -109,8 +109,8 @@ def _geometry_dtype(codes: Tensor) -> torch.dtype:
 
 
 def _per_roi_intrinsics(intrinsics: list[Tensor], boxes: list[Tensor], dtype: torch.dtype) -> Tensor:
-    """One ``(3, 3)`` per image -> ``(R, 3, 3)``, one per RoI, in ``dtype`` (the features' dtype,
-    as torchvision casts target boxes to the proposals' dtype)."""
+    """One ``(3, 3)`` per image -> ``(R, 3, 3)``, one per RoI, in ``dtype`` (the geometry's,
+    :func:`_geometry_dtype`: at least float32, whatever the features' dtype)."""
     return torch.cat([K.to(dtype).expand(b.shape[0], 3, 3) for K, b in zip(intrinsics, boxes)], dim=0)
 
 
