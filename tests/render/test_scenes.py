@@ -65,6 +65,19 @@ class TestRestRotations:
         # the largest face is the most likely
         assert np.abs(R[np.argmax(w)] @ [0, 0, 1]).argmax() == 2
 
+    def test_a_centre_of_mass_outside_the_hull_does_not_hang(self):
+        # trimesh redraws the centre of mass until it is inside the hull: one outside (faces wound
+        # inconsistently) never returned. The hull's is used, with a warning naming the mesh.
+        box = trimesh.creation.box((0.1, 0.06, 0.03))
+        box.metadata["name"] = "flipped"
+        box.center_mass = [0.2, 0.0, 0.0]
+        with pytest.warns(RuntimeWarning, match=r"mesh 'flipped': its centre of mass \[0.2, 0.0, 0.0\] lies outside "
+                                                r"its convex hull"):
+            R, w = rest_rotations(box)
+        reference, w_ref = rest_rotations(trimesh.creation.box((0.1, 0.06, 0.03)))
+        np.testing.assert_allclose(R, reference, atol=1e-9)
+        np.testing.assert_allclose(w, w_ref, atol=1e-9)
+
     def test_metadata_wins(self, demo):
         meshes, _ = demo
         R, w = rest_rotations(meshes[0])

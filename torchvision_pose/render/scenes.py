@@ -25,6 +25,7 @@ fraction ``object_scale`` of the image's smaller side, which makes the defaults 
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -205,7 +206,18 @@ def rest_rotations(
     if flat:
         raise ValueError(f"mesh {mesh.metadata.get('name')!r} has no volume, so no resting pose on a table: give "
                          f"its metadata['rest_rotations'], or use the 'full' sampler")
-    transforms, probs = trimesh.poses.compute_stable_poses(mesh)
+    # trimesh's search redraws the centre of mass until it is strictly inside the hull, so one
+    # outside it (a mesh whose faces are wound inconsistently, which load_mesh does not repair)
+    # never returns: use the hull's then, which is inside by construction.
+    hull = mesh.convex_hull
+    center_mass = np.asarray(mesh.center_mass, dtype=np.float64)
+    if not np.all(np.einsum("ij,ij->i", center_mass - hull.triangles_center, hull.face_normals) < 0):
+        warnings.warn(f"mesh {mesh.metadata.get('name')!r}: its centre of mass {center_mass.tolist()} lies outside "
+                      "its convex hull (faces wound inconsistently? trimesh.repair.fix_normals mends that): its "
+                      "resting poses are computed with the hull's centre of mass instead", RuntimeWarning,
+                      stacklevel=2)
+        center_mass = np.asarray(hull.center_mass, dtype=np.float64)
+    transforms, probs = trimesh.poses.compute_stable_poses(mesh, center_mass=center_mass)
     probs = np.asarray(probs, dtype=np.float64)
     order = np.argsort(-probs, kind="stable")[:max_poses]
     order = [i for i in order if probs[i] >= min_probability] or [int(np.argmax(probs))]
