@@ -11,6 +11,7 @@ from torchvision_pose.render.backends import (
     Silhouette,
     create_renderer,
     projection_from_K,
+    shade,
     silhouette_window,
 )
 from torchvision_pose.render.raycast import RaycastRenderer
@@ -230,6 +231,48 @@ class TestCreateRenderer:
         with warnings.catch_warnings():
             warnings.simplefilter("error")
             assert create_renderer([trimesh.creation.box()], "auto").name == "gl"
+
+    def test_a_scene_the_backends_would_read_otherwise_is_refused(self, K_small):
+        r = create_renderer([trimesh.creation.box((0.05, 0.05, 0.05))], "raycast")
+        ok = dict(meshes_idx=[0, 0], R=[np.eye(3)] * 2, t=[[0, 0, 0.5], [0.05, 0, 0.6]])
+        r.render(_scene(K_small, **ok))
+        bad_K = K_small.copy()
+        bad_K[2, 2] = 2.0  # GL reads fx, s, cx, fy, cy only; the ray caster inverts all of K
+        with pytest.raises(ValueError, match=r"scene.K must be \(3, 3\) intrinsics"):
+            r.render(_scene(bad_K, **ok))
+        with pytest.raises(ValueError, match=r"scene.R_m2c must have shape \(2, 3, 3\) \(2 objects, an image of "
+                                             r"160x120\), instead got \(1, 3, 3\)"):
+            r.render(_scene(K_small, [0, 0], [np.eye(3)], ok["t"]))
+        with pytest.raises(ValueError, match=r"scene.background must have shape \(120, 160, 3\)"):
+            r.render(_scene(K_small, **ok, background=np.zeros((10, 10, 3), np.uint8)))
+
+    def test_light_directions_are_unit_in_both_backends(self):
+        # GL normalized the direction, the ray caster did not: a length-2 direction doubled its diffuse term.
+        n = np.array([[0.0, 0.0, -1.0]])
+        p = np.array([[0.0, 0.0, 0.5]])
+        albedo = np.full((1, 3), 0.5)
+        unit = shade(albedo, n, p, Light(np.array([0.0, 0.6, -0.8]), np.ones(3)))
+        twice = shade(albedo, n, p, Light(np.array([0.0, 1.2, -1.6]), np.ones(3)))
+        np.testing.assert_array_equal(unit, twice)
+        with pytest.raises(ValueError, match=r"Light.direction_c must be a finite non-zero 3-vector"):
+            Light(np.zeros(3), np.ones(3))
+        with pytest.raises(ValueError, match=r"Light.color must be 3 finite intensities >= 0"):
+            Light(np.array([0.0, 0.0, -1.0]), np.array([1.0, -1.0, 1.0]))
+
+    def test_far_texture_repeats_sample_the_same_texels(self):
+        from torchvision_pose.render.raycast import _sample_texture
+
+        texture = (np.random.default_rng(0).random((64, 64, 3)) * 255).astype(np.uint8)
+        near = _sample_texture(texture, np.array([[0.3, 0.5], [0.7, 0.2]]))
+        for shift in (600.0, 6000.0, 60000.0, -600.0):
+            np.testing.assert_array_equal(_sample_texture(texture, np.array([[0.3 + shift, 0.5], [0.7, 0.2 - shift]])),
+                                          near, err_msg=str(shift))
+
+    def test_bad_meshes_are_not_taken_for_a_missing_gl(self):
+        # Converted before the GL attempt: the error names the meshes, not EGL.
+        for backend in ("gl", "auto", "raycast"):
+            with pytest.raises(ValueError, match=r"meshes must hold at least one mesh"):
+                create_renderer([], backend)
 
     def test_bad_object_index(self, K_small):
         r = create_renderer([trimesh.creation.box()], "raycast")

@@ -301,6 +301,19 @@ class Renderer:
         self.close()
 
     def _check_scene(self, scene: Scene) -> None:
+        # The backends read K differently (GL only fx, s, cx, fy, cy; the ray caster inverts all of
+        # it) and zip the per-object arrays: a K or arrays that disagree would draw two images.
+        K = np.asarray(scene.K, dtype=np.float64)
+        if K.shape != (3, 3) or not np.isfinite(K).all() or K[1, 0] != 0 or not np.allclose(K[2], [0, 0, 1]) \
+                or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise ValueError(f"scene.K must be (3, 3) intrinsics [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, "
+                             f"instead got {scene.K!r}")
+        n = len(scene.object_indices)
+        for name, value, shape in (("R_m2c", scene.R_m2c, (n, 3, 3)), ("t_m2c", scene.t_m2c, (n, 3)),
+                                   ("background", scene.background, (scene.height, scene.width, 3))):
+            if np.shape(value) != shape:
+                raise ValueError(f"scene.{name} must have shape {shape} ({n} objects, an image of {scene.width}x"
+                                 f"{scene.height}), instead got {np.shape(value)}")
         bad = [int(i) for i in scene.object_indices if not 0 <= int(i) < len(self.meshes)]
         if bad:
             raise ValueError(f"scene.object_indices must be in [0, {len(self.meshes)}), instead got {bad}")
@@ -323,6 +336,11 @@ def create_renderer(meshes: Sequence[RenderMesh | trimesh.Trimesh], backend: str
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {list(BACKENDS)}, instead got {backend!r}")
+    # Converted (and checked) once, outside the fallback below: an error in the meshes is not the
+    # GL context's.
+    meshes = [m if isinstance(m, RenderMesh) else RenderMesh.from_trimesh(m) for m in meshes]
+    if not meshes:
+        raise ValueError("meshes must hold at least one mesh, instead got none")
     if backend in ("gl", "auto"):
         try:
             from torchvision_pose.render.gl import GLRenderer

@@ -339,8 +339,8 @@ def demo_meshes(names: Sequence[str] | None = None) -> list[trimesh.Trimesh]:
         names: which objects, in this order (default: all of :data:`DEMO_OBJECT_NAMES`).
 
     Returns:
-        one mesh per name, with vertex colours and ``metadata`` (name, symmetries, rest
-        rotations).
+        one mesh per name, textured (its baked texture atlas) and with ``metadata``
+        (name, symmetries, rest rotations).
 
     Example:
         >>> meshes = demo_meshes(["can"])

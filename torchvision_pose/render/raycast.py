@@ -58,6 +58,10 @@ def _sample_texture(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
     rows = -(-P // cols)
     mx = np.zeros(rows * cols, np.float32)
     my = np.zeros(rows * cols, np.float32)
+    # Wrapped to one copy first (in float64): far repeats (a table's tiled texture) would lose
+    # float32 precision in the pixel coordinate, which GL's repeat does not.
+    uv = np.asarray(uv, dtype=np.float64)
+    uv = uv - np.floor(uv)
     mx[:P] = uv[:, 0] * w - 0.5
     my[:P] = (1.0 - uv[:, 1]) * h - 0.5
     out = cv2.remap(texture, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR,

@@ -56,7 +56,8 @@ class Light:
     """A directional light plus ambient term, Blinn-Phong shading.
 
     Attributes:
-        direction_c: ``(3,)`` unit vector from the surface towards the light, camera frame.
+        direction_c: ``(3,)`` direction from the surface towards the light, camera frame (stored
+            normalized).
         color: ``(3,)`` RGB intensity (about ``[0, 1.3]``).
         ambient: ambient fraction in ``[0, 1]``.
         specular: specular strength.
@@ -68,6 +69,19 @@ class Light:
     ambient: float = 0.3
     specular: float = 0.2
     shininess: float = 32.0
+
+    def __post_init__(self) -> None:
+        # Stored unit-length, so that both backends shade with one direction (GL normalized it,
+        # the ray caster did not, doubling the diffuse term of a length-2 direction).
+        d = np.asarray(self.direction_c, dtype=np.float64)
+        norm = float(np.linalg.norm(d)) if d.shape == (3,) else math.nan
+        if not (math.isfinite(norm) and norm > 0):
+            raise ValueError(f"Light.direction_c must be a finite non-zero 3-vector, instead got {self.direction_c!r}")
+        self.direction_c = d / norm
+        color = np.asarray(self.color, dtype=np.float64)
+        if color.shape != (3,) or not np.isfinite(color).all() or (color < 0).any():
+            raise ValueError(f"Light.color must be 3 finite intensities >= 0, instead got {self.color!r}")
+        self.color = color
 
 
 @dataclass
@@ -349,7 +363,9 @@ def sample_tabletop_scene(
         max_tilt_deg: largest angle between an object's rest "up" axis and the table normal.
         roll_deg: largest rotation of the camera about its optical axis.
         object_scale: range of the fraction of ``min(width, height)`` the mean object diameter
-            spans at the look-at distance.
+            spans at the look-at distance, before the camera steps back by the largest object's
+            radius (so that objects around the target fit): the objects appear up to about 15 %
+            smaller than the range says.
         max_tries: attempts per object placement and for a camera that sees every object centre.
 
     Returns:
