@@ -21,8 +21,8 @@ SCRIPT = textwrap.dedent("""
     sys.path.insert(0, {here!r})
     from engine_toys import ToyDataset, ToyModel
     from torchvision_pose.engine.data import EpochSampler, build_train_loader
-    from torchvision_pose.engine.distributed import (cleanup_distributed, gather_objects, setup_distributed,
-                                                     unwrap, wrap_ddp)
+    from torchvision_pose.engine.distributed import (broadcast_buffers, cleanup_distributed, gather_objects,
+                                                     setup_distributed, unwrap, wrap_ddp)
     from torchvision_pose.engine.trainer import build_lr_scheduler, build_optimizer, fit
 
     dist = setup_distributed("cpu")
@@ -36,8 +36,12 @@ SCRIPT = textwrap.dedent("""
                  total_steps=3, dist=dist, progress=False,
                  on_checkpoint=lambda step, m: None)
     ranks = gather_objects(dist.rank, dist)
+    # Statistics each rank updated from its own batch (as BatchNorm's after a step): rank 0's after.
+    model.register_buffer("stat", torch.full((3,), 10.0 + dist.rank))
+    broadcast_buffers(model, dist)
+    stats = gather_objects(model.stat.tolist(), dist)
     if dist.is_main:
-        json.dump({{"losses": result.losses, "ranks": ranks, "backend": dist.backend,
+        json.dump({{"losses": result.losses, "ranks": ranks, "backend": dist.backend, "stats": stats,
                    "weight": unwrap(model).lin.weight.tolist(), "bias": unwrap(model).lin.bias.tolist()}},
                   open({out!r}, "w"))
     cleanup_distributed(dist)
@@ -68,6 +72,7 @@ def test_ddp_on_two_gloo_processes_equals_one_process_on_the_global_batch(tmp_pa
     assert proc.returncode == 0, proc.stderr[-3000:]
     ddp = json.loads(out.read_text())
     assert ddp["ranks"] == [0, 1] and ddp["backend"] == "gloo"
+    assert ddp["stats"] == [[10.0] * 3, [10.0] * 3]  # broadcast_buffers: every rank holds rank 0's
 
     torch.manual_seed(0)
     model = ToyModel()

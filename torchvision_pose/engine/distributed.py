@@ -28,6 +28,7 @@ __all__ = [
     "barrier",
     "wrap_ddp",
     "unwrap",
+    "broadcast_buffers",
 ]
 
 
@@ -159,6 +160,17 @@ def wrap_ddp(model: nn.Module, info: DistInfo, *, find_unused_parameters: bool =
     device_ids = [info.device.index] if info.device.type == "cuda" else None
     return nn.parallel.DistributedDataParallel(model, device_ids=device_ids,
                                                find_unused_parameters=find_unused_parameters)
+
+
+def broadcast_buffers(model: nn.Module, info: DistInfo, src: int = 0) -> None:
+    """Copy every buffer of ``model`` (BatchNorm running statistics, ...) from rank ``src`` to the
+    other ranks. DDP does so at the start of each training forward only, so after the last step
+    each rank holds the statistics of its own batch; an evaluation (or a checkpoint, which holds
+    rank 0's) must see one model."""
+    if not info.distributed:
+        return
+    for buffer in unwrap(model).buffers():
+        dist.broadcast(buffer.data, src)
 
 
 def unwrap(model: nn.Module) -> nn.Module:

@@ -41,6 +41,7 @@ from torchvision_pose.engine.data import (
 from torchvision_pose.engine.distributed import (
     DistInfo,
     barrier,
+    broadcast_buffers,
     cleanup_distributed,
     gather_objects,
     setup_distributed,
@@ -350,6 +351,9 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
     def on_evaluate(step: int) -> dict[str, float]:
         if data.val is None:
             return {}
+        # Every rank scores its share of the split with rank 0's BatchNorm statistics, those the
+        # checkpoint holds (DDP syncs them at each training forward only, before the step).
+        broadcast_buffers(model, dist)
         result = evaluate_model(eval_model, data.val, eval_objects, device=dist.device, dist=dist,
                                 max_images=cfg.val_max_images, out_dir=output / "eval", amp_dtype=amp_dtype,
                                 workers=min(cfg.workers, 2), seed=cfg.seed)
