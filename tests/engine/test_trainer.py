@@ -284,6 +284,24 @@ def test_a_resume_that_reruns_the_start_steps_evaluation_drops_only_its_rows(tmp
                                                                                                "val/auc"]
 
 
+def test_a_new_run_in_a_reused_folder_drops_the_earlier_attempts_events(tmp_path):
+    # An attempt that crashed before its first checkpoint, then the same command again (step 0):
+    # the CSV starts empty, and TensorBoard must not show the first attempt's values beside it.
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    log = RunLog(tmp_path, tensorboard=True)
+    for step in (1, 2, 3):
+        log.scalars(step, {"loss": 10.0 + step}, prefix="train/")
+    log.close()
+    log = RunLog(tmp_path, tensorboard=True)
+    log.scalars(1, {"loss": 1.0}, prefix="train/")
+    log.close()
+    assert read_metrics_csv(tmp_path / "metrics.csv") == [{"step": 1, "tag": "train/loss", "value": 1.0}]
+    events = EventAccumulator(str(tmp_path / "tensorboard"))
+    events.Reload()
+    assert [(e.step, e.value) for e in events.Scalars("train/loss")] == [(1, 1.0)]
+
+
 def test_a_torn_last_row_of_the_log_is_dropped_on_resume(tmp_path):
     # A crash (power loss, full disk) in the middle of a row leaves "3,train/loss_po": the resumed
     # run drops it with a warning instead of failing on it; reading the file names the line.

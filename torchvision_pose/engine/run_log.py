@@ -78,15 +78,13 @@ class RunLog:
                 warnings.warn(f"TensorBoard logging disabled ({e}); install tensorboard to enable it",
                               RuntimeWarning, stacklevel=2)
             else:
-                # TensorBoard purges whole steps, not tags: with a rerun, the start step's kept
-                # rows are written again after its purge.
-                purge = start_step if rerun_prefix else start_step + 1
-                self._writer = SummaryWriter(str(self.folder / "tensorboard"),
-                                             purge_step=purge if start_step else None)
-                if rerun_prefix:
-                    for r in rows:
-                        if r["step"] == start_step:
-                            self._writer.add_scalar(r["tag"], float(r["value"]), int(r["step"]))
+                # Events from the start step on are purged (a new run in a reused folder, step 0,
+                # drops an earlier attempt's), and the rows kept at the start step are written again:
+                # TensorBoard purges whole steps, not the rerun's tags alone.
+                self._writer = SummaryWriter(str(self.folder / "tensorboard"), purge_step=start_step)
+                for r in rows:
+                    if r["step"] == start_step:
+                        self._writer.add_scalar(r["tag"], float(r["value"]), int(r["step"]))
 
     def scalars(self, step: int, values: Mapping[str, float], prefix: str = "") -> None:
         """Record ``values`` at ``step``, each under ``prefix + name``."""
