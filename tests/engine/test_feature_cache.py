@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from torchvision_pose.engine.config import TrainConfig
+from torchvision_pose.engine.errors import FeatureCacheTooLargeError
 from torchvision_pose.engine.feature_cache import (
     FeatureCache,
     PoseBranchOnFeatures,
@@ -202,13 +203,23 @@ def test_the_cache_keeps_the_levels_in_the_backbones_order():
         torch.testing.assert_close(actual, _live_pose_loss(model, image, target), rtol=1e-5, atol=1e-7)
 
 
-def test_a_cache_larger_than_the_memory_it_may_use_fails_after_the_first_image(monkeypatch):
+def test_a_cache_larger_than_the_memory_it_may_use_fails_as_soon_as_it_is_known(monkeypatch):
     from torchvision_pose.engine import feature_cache
 
     model = _model()
-    items = _items() + _items()[:1]  # the first image's size, three items
+    items = _items() + _items()[:1]  # 64x64, 96x64 (1.5 times the features), 64x64
     item_bytes = cache_pose_features(model, items[:1]).nbytes
-    assert len(cache_pose_features(model, items, max_bytes=3 * item_bytes)) == 3
+    wide_bytes = cache_pose_features(model, items[1:2]).nbytes
+    assert wide_bytes > item_bytes
+    # After the wide image the estimate is what is held plus the largest item's size per item to come.
+    assert len(cache_pose_features(model, items, max_bytes=item_bytes + 2 * wide_bytes)) == 3
+    # A user's choice of sizes, reported by the CLI without a traceback (a MemoryError is not).
+    from torchvision_pose.engine.errors import USER_ERRORS
+
+    assert issubclass(FeatureCacheTooLargeError, MemoryError) and FeatureCacheTooLargeError in USER_ERRORS
+    # The first image's size times three would fit: the larger second one is counted as it comes.
+    with pytest.raises(FeatureCacheTooLargeError, match=r"up to .* MiB per image and draw x 3 draws"):
+        cache_pose_features(model, items, max_bytes=3 * item_bytes)
     reads = []
 
     class Counted(torch.utils.data.Dataset):
@@ -219,8 +230,8 @@ def test_a_cache_larger_than_the_memory_it_may_use_fails_after_the_first_image(m
             reads.append(i)
             return items[i]
 
-    with pytest.raises(MemoryError, match=r"feature_cache: the cache would hold about .* GiB \(.* MiB per image "
-                                          r"and draw x 6 draws\), more than the .* GiB of memory it may use"):
+    with pytest.raises(MemoryError, match=r"feature_cache: the cache would hold about .* GiB \(up to .* MiB per "
+                                          r"image and draw x 6 draws\), more than the .* GiB of memory it may use"):
         cache_pose_features(model, Counted(), copies=2, max_bytes=6 * item_bytes - 1)
     assert reads == [0]  # nothing computed past the first image
     # By default: the memory available now, shared by the node's processes.

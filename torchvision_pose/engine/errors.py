@@ -6,7 +6,8 @@ a bug and keeps its traceback.
 
 from __future__ import annotations
 
-__all__ = ["CheckpointError", "IncompatibleCheckpointError", "NonFiniteLossError", "USER_ERRORS"]
+__all__ = ["CheckpointError", "IncompatibleCheckpointError", "NonFiniteLossError", "FeatureCacheTooLargeError",
+           "USER_ERRORS"]
 
 
 class CheckpointError(RuntimeError):
@@ -30,7 +31,12 @@ class NonFiniteLossError(FloatingPointError):
         self.diagnostic = diagnostic
 
 
+class FeatureCacheTooLargeError(MemoryError):
+    """The feature cache would not fit in the memory it may use (a choice of sizes the user can
+    change, unlike a ``MemoryError`` from an allocation, which stays a bug report)."""
+
+
 USER_ERRORS: tuple[type[BaseException], ...] = (
-    CheckpointError, NonFiniteLossError, FileNotFoundError, FileExistsError, NotADirectoryError, PermissionError,
+    CheckpointError, NonFiniteLossError, FeatureCacheTooLargeError, FileNotFoundError, FileExistsError, NotADirectoryError, PermissionError,
     ValueError, TypeError,
 )

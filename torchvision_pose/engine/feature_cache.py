@@ -47,6 +47,7 @@ from torch import Tensor, nn
 from torch.utils.data import Dataset
 
 from torchvision_pose.engine.data import seeded
+from torchvision_pose.engine.errors import FeatureCacheTooLargeError
 from torchvision_pose.objects import ObjectSet  # noqa: F401  (the doctest's namespace)
 
 __all__ = ["FeatureCache", "PoseBranchOnFeatures", "cache_pose_features", "check_pose_gt_jitter", "POSE_TARGET_KEYS"]
@@ -108,16 +109,17 @@ def cache_pose_features(model: nn.Module, dataset: Any, *, copies: int = 1, seed
         dtype: storage dtype of the features (float16 halves the memory; the pose branch computes
             in float32).
         progress: print a line every 10 % of the images.
-        max_bytes: the most the cache may hold; after the first image its size is estimated as
-            that image's times the number of items, and a larger one raises ``MemoryError`` before
-            the rest is computed. Default: the host memory available now (``MemAvailable``),
+        max_bytes: the most the cache may hold; after each image its size is estimated as the
+            items so far plus the largest one's size for each item still to come, and a larger one
+            raises :class:`~torchvision_pose.engine.errors.FeatureCacheTooLargeError` (a
+            ``MemoryError``) before the rest is computed. Default: the host memory available now (``MemAvailable``),
             shared by the node's processes (torchrun's ``LOCAL_WORLD_SIZE``); none where unknown.
 
     Returns:
         the :class:`FeatureCache`.
 
     Raises:
-        MemoryError: the estimated cache is over ``max_bytes``.
+        FeatureCacheTooLargeError: the estimated cache is over ``max_bytes``.
         ValueError: an image's features are not finite in ``dtype`` (beyond float16's 65504, or
             nan/inf from the backbone), named by its dataset index.
     """
@@ -133,6 +135,7 @@ def cache_pose_features(model: nn.Module, dataset: Any, *, copies: int = 1, seed
     model.eval()
     model.transform.train()  # resized as in training; the backbone runs in eval mode
     items: list[tuple[Tensor, dict[str, Tensor]]] = []
+    held_bytes = largest = 0
     channels = 0
     n = len(dataset)
     total = copies * n
@@ -161,8 +164,12 @@ def cache_pose_features(model: nn.Module, dataset: Any, *, copies: int = 1, seed
                 entry["image_size"] = torch.tensor(images.image_sizes[0], dtype=torch.int64)
                 entry["feature_shapes"] = torch.tensor([list(lv.shape[-2:]) for lv in levels], dtype=torch.int64)
                 items.append((flat, entry))
-                if len(items) == 1 and max_bytes is not None:
-                    _check_size(flat.numel() * flat.element_size(), total, max_bytes)
+                item_bytes = flat.numel() * flat.element_size()
+                held_bytes += item_bytes
+                largest = max(largest, item_bytes)
+                if max_bytes is not None:
+                    # Each item's size counts (a multi-scale min_size draws larger ones later).
+                    _check_size(held_bytes, largest, total - len(items), total, max_bytes)
                 done = len(items)
                 if progress and (done == total or done % max(1, total // 10) == 0):
                     print(f"feature cache: {done}/{total} images", file=sys.stderr, flush=True)
@@ -200,11 +207,13 @@ def _available_memory() -> int | None:
         return None
 
 
-def _check_size(item_bytes: int, items: int, max_bytes: int) -> None:
-    need = item_bytes * items
+def _check_size(held_bytes: int, item_bytes: int, remaining: int, items: int, max_bytes: int) -> None:
+    """Refuse a cache whose items so far (``held_bytes``) and ``remaining`` more of the largest
+    item so far (``item_bytes``) would exceed ``max_bytes``."""
+    need = held_bytes + item_bytes * remaining
     if need > max_bytes:
-        raise MemoryError(
-            f"feature_cache: the cache would hold about {need / 2**30:.1f} GiB ({item_bytes / 2**20:.2f} MiB per "
+        raise FeatureCacheTooLargeError(
+            f"feature_cache: the cache would hold about {need / 2**30:.1f} GiB (up to {item_bytes / 2**20:.2f} MiB per "
             f"image and draw x {items} draws), more than the {max_bytes / 2**30:.1f} GiB of memory it may use: lower "
             f"min_size/max_size or fpn_out_channels, use fewer images or copies (feature_cache), or train the "
             f"pose stage without a cache")
