@@ -19,10 +19,22 @@ def test_help_has_examples(capsys):
 
 
 @pytest.mark.slow
-def test_quick_demo_writes_the_report(tmp_path, capsys):
+def test_quick_demo_writes_the_report(tmp_path, capsys, monkeypatch):
+    from torchvision_pose.engine import evaluate as evaluate_module
+
+    seen = []  # the objects the demo's three evaluations score with
+    real = evaluate_module.evaluate_model
+
+    def spy(model, dataset, objects, **kwargs):
+        seen.append((int(objects.symmetries.shape[1]), int(model.objects.symmetries.shape[1])))
+        return real(model, dataset, objects, **kwargs)
+
+    monkeypatch.setattr(evaluate_module, "evaluate_model", spy)
     out = tmp_path / "demo"
     with tiny.one_thread():
         assert main(["demo", "--quick", "--output", str(out), "--no-progress"]) == 0
+    # The dataset's symmetries at the BOP toolkit's sampling, as `tvpose eval` uses, not the model's.
+    assert len(seen) == 3 and all(used > own for used, own in seen), seen
     printed = capsys.readouterr().out
     assert f"report: {out / 'report.md'}" in printed
     assert {"report.md", "metrics.json", "metrics.md", "add_curves.png", "adds_curves.png", "overlays",

@@ -253,7 +253,7 @@ def run_demo(output: str | Path, *, quick: bool = False, recipe: DemoRecipe | No
     """
     from torchvision_pose.engine.builders import load_trained_model
     from torchvision_pose.engine.distributed import resolve_device
-    from torchvision_pose.engine.evaluate import evaluate_model
+    from torchvision_pose.engine.evaluate import evaluate_model, evaluation_objects
     from torchvision_pose.engine.run import build_datasets, train
 
     t0 = time.perf_counter()
@@ -284,12 +284,15 @@ def run_demo(output: str | Path, *, quick: bool = False, recipe: DemoRecipe | No
     model, objects, _ = load_trained_model(init, device=dev, score_threshold=recipe.overlay_score_threshold)
     # One call: the test split to evaluate, and the training split (unaugmented) to fit the constant codes on.
     data = build_datasets(cfg.replace(val_split="test", augment=False), objects=objects)
-    result = evaluate_model(model, data.val, objects, device=dev, out_dir=output)
+    # The dataset's symmetries as the BOP toolkit samples them, as training's evaluations and
+    # `tvpose eval` use them (the model's are sampled coarser, for the loss).
+    eval_objects = evaluation_objects(objects, cfg.dataset, data.root)
+    result = evaluate_model(model, data.val, eval_objects, device=dev, out_dir=output)
     baselines, gt = {}, {"learned": pose_errors_on_gt_boxes(model, data.val, dev)}
     rot_codes, trans_codes = fit_constant_pose_codes(data.train, objects, model.pose_coder)
     for name, baseline_model in (("box_only", box_only_copy(model)),
                                  ("fitted_constant", constant_code_copy(model, rot_codes, trans_codes))):
-        baselines[name] = evaluate_model(baseline_model, data.val, objects, device=dev, out_dir=output / name)
+        baselines[name] = evaluate_model(baseline_model, data.val, eval_objects, device=dev, out_dir=output / name)
         gt[name] = pose_errors_on_gt_boxes(baseline_model, data.val, dev)
     comparison = _comparison_lines(result, baselines, gt)
     overlays = _draw_overlays(model, data.val, objects, output / "overlays", recipe.num_overlays,
