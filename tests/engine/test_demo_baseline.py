@@ -1,3 +1,5 @@
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -38,9 +40,17 @@ def test_box_only_copy_gives_the_box_only_pose():
     torch.testing.assert_close(out["translations"], t, atol=1e-5, rtol=0)
     # the ground truth being that very pose, the box-only errors on GT boxes are zero
     target = {"boxes": boxes, "labels": labels, "rotations": R, "translations": t, "intrinsics": K}
+    baseline.train()
     errors = pose_errors_on_gt_boxes(baseline, _OneItem(target), torch.device("cpu"))
     assert errors["num_instances"] == 1
     assert errors["median_rotation_error_deg"] < 0.05 and errors["median_translation_error_m"] < 1e-4
+    assert baseline.training  # left in the mode it came in
+    # A split without objects: NaN medians, no instance (torch.cat of nothing raised before).
+    empty = {"boxes": torch.zeros(0, 4), "labels": torch.zeros(0, dtype=torch.int64),
+             "rotations": torch.zeros(0, 3, 3), "translations": torch.zeros(0, 3), "intrinsics": K}
+    errors = pose_errors_on_gt_boxes(baseline, _OneItem(empty), torch.device("cpu"))
+    assert errors["num_instances"] == 0 and errors["per_class"] == {} and errors["by_box_size"] == []
+    assert math.isnan(errors["median_rotation_error_deg"]) and math.isnan(errors["median_translation_error_m"])
 
 
 class _Items(torch.utils.data.Dataset):

@@ -136,11 +136,12 @@ def pose_errors_on_gt_boxes(model: torch.nn.Module, dataset: Any, device: torch.
     in the dataset's pixels; ties split by dataset order), smallest first: per third its size range
     (``min_box_px``, ``max_box_px``), the three medians and the instance count, so that errors that
     grow as the RoIs shrink show (fewer than three instances give fewer parts). Medians are taken as
-    the evaluator's (of an even count, the mean of the two middle values).
+    the evaluator's (of an even count, the mean of the two middle values). A split without an
+    object gives NaN medians and ``num_instances`` 0. The model's mode is left as it was
+    (:meth:`~torchvision_pose.models.PoseRCNN.predict_poses` runs in eval mode).
     """
     from torchvision_pose.metrics import rotation_error
 
-    model.eval()
     objects = model.objects
     R_pred, R_gt, trans, labels, sizes = [], [], [], [], []
     for i in range(len(dataset)):
@@ -155,6 +156,10 @@ def pose_errors_on_gt_boxes(model: torch.nn.Module, dataset: Any, device: torch.
         labels.append(target["labels"].cpu())
         wh = (target["boxes"][:, 2:] - target["boxes"][:, :2]).cpu().double().clamp(min=0)
         sizes.append(wh.prod(dim=-1).sqrt())
+    if not R_pred:
+        nan = float("nan")
+        return {"median_rotation_error_deg": nan, "median_rotation_error_sym_deg": nan, "median_translation_error_m": nan,
+                "rotation_error_below_30deg": nan, "num_instances": 0, "per_class": {}, "by_box_size": []}
     Rp, Rg, t, lab = torch.cat(R_pred), torch.cat(R_gt), torch.cat(trans), torch.cat(labels)
     size = torch.cat(sizes)
     r = rotation_error(Rp, Rg)
