@@ -95,6 +95,12 @@ def test_a_run_on_real_data_not_on_disk_needs_an_example(tmp_path_factory):
     _, objects, _ = load_trained_model(tiny.tiny_run(tmp_path_factory))
     with pytest.raises(ValueError, match=r"the run's bop data \(/nowhere\) is not on disk here; give --image"):
         example_input({"config": {"dataset": "bop", "data": "/nowhere", "synthetic_size": [320, 240]}}, objects)
+    # --intrinsics alone would be ignored: the example would be another image with its own camera.
+    with pytest.raises(ValueError, match=r"--intrinsics describes the camera of --image, instead got no --image"):
+        example_input({"config": {"dataset": "synthetic", "synthetic_size": [64, 48]}}, objects,
+                      intrinsics="100,100,32,24")
+    with pytest.raises(ValueError, match=r"--image needs --intrinsics"):
+        example_input({"config": {}}, objects, image="photo.png")
 
 
 def test_onnx_gives_the_eager_detections_and_poses(tmp_path, tmp_path_factory):

@@ -311,6 +311,9 @@ def example_input(checkpoint: dict[str, Any], objects: ObjectSet, *, image: str 
     on BOP or YCB-Video data not on disk needs ``image`` or ``image_size``)."""
     from torchvision_pose.engine.data import synthetic_intrinsics
 
+    if image is None and intrinsics is not None:
+        raise ValueError("--intrinsics describes the camera of --image, instead got no --image (the example would be "
+                         "another image with its own camera): give --image too, or leave --intrinsics out")
     if image is not None:
         from torchvision_pose.engine.predict import iter_images, parse_intrinsics
 
