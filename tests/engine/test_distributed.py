@@ -57,6 +57,14 @@ def test_single_process_helpers():
     assert wrap_ddp(model, info) is model
 
 
+def test_one_gpu_for_every_torchrun_process_is_refused(monkeypatch):
+    from torchvision_pose.engine.distributed import setup_distributed
+
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    with pytest.raises(ValueError, match=r"device 'cuda:1' names one GPU for all 2 processes of torchrun: use 'cuda'"):
+        setup_distributed("cuda:1")
+
+
 @pytest.mark.slow
 def test_ddp_on_two_gloo_processes_equals_one_process_on_the_global_batch(tmp_path):
     out = tmp_path / "ddp.json"
