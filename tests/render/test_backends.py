@@ -286,6 +286,26 @@ class TestCreateRenderer:
         assert x0 >= -W and x1 <= 2 * W
 
 
+def test_the_gl_renderer_releases_what_it_replaces_and_refuses_to_render_closed(require_gl, K_small):
+    import moderngl
+
+    r = create_renderer([trimesh.creation.box((0.05, 0.05, 0.05))], "gl")
+    scene = _scene(K_small, [0], [np.eye(3)], [[0, 0, 0.5]])
+    r.render(scene, silhouettes=True)
+    old = [*r._fbo.color_attachments, r._fbo.depth_attachment, *r._sil_fbo.color_attachments,
+           r._sil_fbo.depth_attachment]
+    small = K_small.copy()
+    small[:2] /= 2
+    r.render(Scene(K=small, width=W // 2, height=H // 2, object_indices=scene.object_indices, R_m2c=scene.R_m2c,
+                   t_m2c=scene.t_m2c, light=scene.light, background=np.zeros((H // 2, W // 2, 3), np.uint8)),
+             silhouettes=True)
+    # A new size: the old framebuffers' renderbuffers are released with them (moderngl leaves them).
+    assert all(isinstance(a.mglo, moderngl.InvalidObject) for a in old)
+    r.close()
+    with pytest.raises(RuntimeError, match="this GLRenderer is closed"):
+        r.render(scene)
+
+
 def test_torchvision_ops_import_after_a_gl_renderer_does_not_crash(require_gl):
     # triton (imported by torchvision.ops) crashes the process when its LLVM loads after Mesa's,
     # which the EGL context brings in: a fresh process renders first, then imports torchvision's

@@ -144,6 +144,13 @@ class GLRenderer(Renderer):
 
         self._mgl = moderngl
         self.ctx = moderngl.create_standalone_context(backend="egl", require=330)
+        try:
+            self._setup()
+        except Exception:
+            self.close()  # a shader or texture the driver refuses must not leave its context behind
+            raise
+
+    def _setup(self) -> None:
         self.prog = self.ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT)
         self.sil_prog = self.ctx.program(vertex_shader=_SIL_VERTEX, fragment_shader=_SIL_FRAGMENT)
         self.prog["u_tex"].value = 0
@@ -179,10 +186,19 @@ class GLRenderer(Renderer):
         tex.filter = (self._mgl.LINEAR_MIPMAP_LINEAR, self._mgl.LINEAR)
         return tex
 
+    @staticmethod
+    def _release_framebuffer(fbo) -> None:
+        # moderngl's Framebuffer.release() leaves its renderbuffers allocated: release them too.
+        attachments = [*fbo.color_attachments, fbo.depth_attachment]
+        fbo.release()
+        for attachment in attachments:
+            if attachment is not None:
+                attachment.release()
+
     def _scene_fbo(self, W: int, H: int):
         if self._fbo_size != (W, H):
             if self._fbo is not None:
-                self._fbo.release()
+                self._release_framebuffer(self._fbo)
             self._fbo = self.ctx.framebuffer(
                 color_attachments=[self.ctx.renderbuffer((W, H), 4), self.ctx.renderbuffer((W, H), 2, dtype="f4")],
                 depth_attachment=self.ctx.depth_renderbuffer((W, H)),
@@ -194,7 +210,7 @@ class GLRenderer(Renderer):
         size = (3 * W, 3 * H)
         if self._sil_size != size:
             if self._sil_fbo is not None:
-                self._sil_fbo.release()
+                self._release_framebuffer(self._sil_fbo)
             self._sil_fbo = self.ctx.framebuffer(
                 color_attachments=[self.ctx.renderbuffer(size, 1, dtype="f4")],
                 depth_attachment=self.ctx.depth_renderbuffer(size),
@@ -221,6 +237,8 @@ class GLRenderer(Renderer):
             self._plane_tex.build_mipmaps()
 
     def render(self, scene: Scene, *, silhouettes: bool = False) -> RenderOutput:
+        if getattr(self, "ctx", None) is None:
+            raise RuntimeError("this GLRenderer is closed (its GL context was released): create another")
         self._check_scene(scene)
         mgl = self._mgl
         W, H, K = scene.width, scene.height, np.asarray(scene.K, np.float64)
@@ -289,3 +307,9 @@ class GLRenderer(Renderer):
         if getattr(self, "ctx", None) is not None:
             self.ctx.release()
             self.ctx = None
+
+    def __del__(self) -> None:  # a renderer dropped without close() gives its context back
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown: the GL library may be gone already
+            pass
