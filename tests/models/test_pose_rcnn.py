@@ -48,6 +48,14 @@ def train_targets(objects):
     return [scene(objects, 0), scene(objects, 1)]
 
 
+def _same_weights(objects, **kwargs):
+    """``tiny_model(objects)`` and ``tiny_model(objects, **kwargs)``, built from the same seed."""
+    torch.manual_seed(0)
+    base = tiny_model(objects)
+    torch.manual_seed(0)
+    return base, tiny_model(objects, **kwargs)
+
+
 def assert_valid_poses(result):
     for r in result:
         assert set(r) >= POSE_KEYS
@@ -212,10 +220,8 @@ class TestTraining:
     def test_direct_parameterization_reaches_the_loss_and_the_decoder(self, objects):
         # The same weights give another loss and other poses when only the parameterization
         # changes: the coder is the one the model was built with, in training and inference.
-        torch.manual_seed(0)
-        roi = tiny_model(objects).train()
-        torch.manual_seed(0)
-        direct = tiny_model(objects, pose_parameterization="direct").train()
+        roi, direct = _same_weights(objects, pose_parameterization="direct")
+        roi.train(), direct.train()
         assert direct.pose_coder.parameterization == "direct" and roi.pose_coder.parameterization == "roi"
         torch.manual_seed(1)
         a = roi(images(), train_targets(objects))["loss_pose"]
@@ -237,10 +243,8 @@ class TestTraining:
 
     def test_the_depth_prior_reaches_the_decoder(self, objects):
         # The same weights, the other prior: the same codes, depths in the closed-form ratio.
-        torch.manual_seed(0)
-        image = tiny_model(objects).eval()
-        torch.manual_seed(0)
-        roi = tiny_model(objects, pose_depth_prior="roi").eval()
+        image, roi = _same_weights(objects, pose_depth_prior="roi")
+        image.eval(), roi.eval()
         assert roi.pose_coder.depth_prior == "roi" and image.pose_coder.depth_prior == "image"
         assert roi.roi_heads.pose_depth_prior == "roi"
         with torch.no_grad():
