@@ -61,7 +61,13 @@ def test_one_gpu_for_every_torchrun_process_is_refused(monkeypatch):
     from torchvision_pose.engine.distributed import setup_distributed
 
     monkeypatch.setenv("WORLD_SIZE", "2")
-    with pytest.raises(ValueError, match=r"device 'cuda:1' names one GPU for all 2 processes of torchrun: use 'cuda'"):
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+    with pytest.raises(ValueError, match=r"device 'cuda:1' names one GPU for all 2 processes of torchrun on this "
+                                         r"node: use 'cuda'"):
+        setup_distributed("cuda:1")
+    # One process per node (torchrun --nnodes 2 --nproc_per_node 1): its one GPU may be named.
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "1")
+    with pytest.raises(ValueError, match=r"asked for, but|torch sees no CUDA GPU"):  # no GPU here: past the check
         setup_distributed("cuda:1")
 
 

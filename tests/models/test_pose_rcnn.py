@@ -467,6 +467,8 @@ class TestAddPoseHead:
         assert model.roi_heads.pose_predictor.rot_pred.weight.dtype == torch.bfloat16
         assert model.objects.points.dtype == model.objects.ref_sizes.dtype == torch.float32
         assert objects.points.dtype == torch.float32 and model.objects is not objects
+        for name, value in objects.named_buffers():  # not rounded through bfloat16 on the way
+            assert torch.equal(dict(model.objects.named_buffers())[name], value), name
 
     def test_copy_or_share(self, objects):
         detector = torchvision_detector()
@@ -834,8 +836,10 @@ class TestPredictPoses:
         expected = model.predict_poses(imgs, box, label, camera())[0]
         model.train()
         stats = {k: v.clone() for k, v in model.state_dict().items() if "running" in k or "num_batches" in k}
+        model.backbone.eval()  # a part the user keeps in eval mode while training stays so
         got = model.predict_poses(imgs, box, label, camera())[0]
-        assert model.training and all(m.training for m in model.modules())
+        assert model.training and not any(m.training for m in model.backbone.modules())
+        assert all(m.training for m in model.roi_heads.modules())
         assert stats and all(torch.equal(model.state_dict()[k], v) for k, v in stats.items())
         torch.testing.assert_close(got["translations"], expected["translations"])
 

@@ -186,6 +186,23 @@ class TestDeterminismAndResume:
             generate_bop_dataset(tmp_path / "one", demo_meshes(), backend="raycast", **{**kw, "num_images": 3})
         assert _json(tmp_path / "one" / "tvpose_synth_train_pbr.json")["rendered_with"] == ["raycast"]
 
+    def test_a_render_stopped_halfway_records_its_renderer(self, tmp_path, monkeypatch):
+        # Its finished images are kept for the resume: which renderer drew them must be kept too.
+        from torchvision_pose.render import synth
+
+        real, calls = synth._save_record, []
+
+        def crash_on_the_second(split_dir, rec):
+            calls.append(rec)
+            if len(calls) == 2:
+                raise OSError(28, "No space left on device")
+            real(split_dir, rec)
+
+        monkeypatch.setattr(synth, "_save_record", crash_on_the_second)
+        with pytest.raises(OSError, match="No space left"):
+            generate_bop_dataset(tmp_path / "ds", demo_meshes(), backend="raycast", **{**SETTINGS, "num_images": 3})
+        assert _json(tmp_path / "ds" / "tvpose_synth_train_pbr.json")["rendered_with"] == ["raycast"]
+
     def test_a_complete_split_is_resumed_without_writing_anything(self, dataset, tmp_path):
         # Every rank of a training run checks its data this way; a read-only copy must do.
         root, _ = dataset

@@ -81,9 +81,11 @@ def setup_distributed(device: str = "auto") -> DistInfo:
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    if world_size > 1 and device.startswith("cuda:"):
-        # Every process would take that one GPU, and NCCL fails obscurely on the duplicate.
-        raise ValueError(f"device {device!r} names one GPU for all {world_size} processes of torchrun: use 'cuda' "
+    local_world_size = int(os.environ.get("LOCAL_WORLD_SIZE", str(world_size)))
+    if local_world_size > 1 and device.startswith("cuda:"):
+        # Every process of the node would take that one GPU, and NCCL fails obscurely on the duplicate.
+        raise ValueError(f"device {device!r} names one GPU for all {local_world_size} processes of torchrun on "
+                         "this node: use 'cuda' "
                          "(or 'auto'), which gives each process its LOCAL_RANK's GPU, and CUDA_VISIBLE_DEVICES to "
                          "choose the GPUs")
     dev = resolve_device(device, local_rank)

@@ -112,10 +112,10 @@ class PoseHead(nn.Module):
         norm_layer: Optional[Callable[..., nn.Module]] = None,
     ) -> None:
         super().__init__()
-        _check_positive_int(in_channels, "in_channels")
-        _check_positive_int(resolution, "resolution")
-        _check_positive_int(conv_channels, "conv_channels")
-        _check_positive_int(representation_size, "representation_size")
+        in_channels = _check_positive_int(in_channels, "in_channels")
+        resolution = _check_positive_int(resolution, "resolution")
+        conv_channels = _check_positive_int(conv_channels, "conv_channels")
+        representation_size = _check_positive_int(representation_size, "representation_size")
         if isinstance(num_convs, bool) or not isinstance(num_convs, int) or num_convs < 0:
             raise ValueError(f"num_convs must be a non-negative int, instead got {num_convs!r}")
         if non_local_scale and not non_local:
@@ -202,8 +202,8 @@ class PosePredictor(nn.Module):
         self, in_channels: int, num_classes: int, *, rotation_dim: int = 4, class_agnostic: bool = False
     ) -> None:
         super().__init__()
-        _check_positive_int(in_channels, "in_channels")
-        _check_positive_int(num_classes, "num_classes")
+        in_channels = _check_positive_int(in_channels, "in_channels")
+        num_classes = _check_positive_int(num_classes, "num_classes")
         self.rotation_dim = _check_rotation_dim(rotation_dim)
         self.num_classes = num_classes
         self.class_agnostic = bool(class_agnostic)

@@ -333,8 +333,9 @@ class PoseRCNN(FasterRCNN):
         pose_head_channels: channels of the head's strided convolutions.
         pose_representation_size: the head's output length. ``non_local_channels``,
             ``pose_head_channels`` and ``pose_representation_size`` size the default head only:
-            they are ignored with a given ``pose_head``, with ``box_only_pose`` and (the first)
-            with ``non_local=False``, so that one set of arguments builds every variant (the
+            they are ignored with a given ``pose_head`` (but for ``pose_representation_size``
+            sizing the default predictor's input when that head has no ``out_channels``), with
+            ``box_only_pose`` and (the first) with ``non_local=False``, so that one set of arguments builds every variant (the
             options that would change a given head's function, ``non_local_scale``,
             ``pose_roi_output_size``, are refused there instead).
         class_agnostic_pose: one pose code for all classes instead of one per class (the default
@@ -602,12 +603,13 @@ class PoseRCNN(FasterRCNN):
                 raise ValueError(f"labels[{i}] must have shape ({b.shape[0]},), instead got {tuple(lab.shape)}")
             self.objects.check_labels(lab, f"labels[{i}]")
             targets[i]["boxes"] = b
-        was_training = self.training
+        modes = {m: m.training for m in self.modules()}  # each module's own (a frozen BatchNorm stays so)
         self.eval()
         try:
             return self._predict_poses(images, boxes, labels, targets)
         finally:
-            self.train(was_training)
+            for m, training in modes.items():
+                m.training = training
 
     @torch.jit.unused
     def _predict_poses(self, images: list[Tensor], boxes: list[Tensor], labels: list[Tensor],
@@ -738,7 +740,8 @@ def add_pose_head(
     if ref is not None:
         new.roi_heads.to(device=ref.device, dtype=ref.dtype)
         if ref.dtype in (torch.float16, torch.bfloat16):
-            new.roi_heads.objects.float()
+            # Not even rounded through it: a copy of the caller's set, moved by device only.
+            new.roi_heads.objects = copy.deepcopy(objects).to(device=ref.device)
     return new
 
 

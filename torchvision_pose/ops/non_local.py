@@ -80,15 +80,17 @@ class NonLocalBlock2d(nn.Module):
     ``gamma`` would leave every gradient of ``W`` at zero forever.)
 
     With ``floor_affinities`` (the default) the softmax modes raise each row of affinities to at
-    least ``max + 2 ln(eps) - ln(N_j)`` before the softmax (``eps`` the dtype's machine epsilon;
-    37 below the row's maximum in float32 for 196 positions). A raised entry's weight is at most
+    least ``max + 2 ln(eps) - ln(N_j)`` before the softmax (``eps`` float32's or float64's machine
+    epsilon: half-precision affinities are floored and normalized in float32, as their spacing can
+    exceed the margin, and the weights rounded back; 37 below the row's maximum in float32 for 196
+    positions). A raised entry's weight is at most
     ``eps^2 / N_j`` before and after, and the other weights move by a relative ``eps^2`` through
     the normalization, so the output is the formula's to the dtype's precision; raised entries
     get no gradient. In exchange no weight falls below ``eps^2 / N_j^2`` (4e-19 in float32), so
     neither the weights nor the products of the softmax's backward (for upstream gradients above
     about 1e-19) reach the subnormal range, which sharp attention otherwise fills and x86 CPUs
-    process several times slower (``benchmarks/speed.py`` measures it). In float16 that smallest
-    weight is itself subnormal, so there the floor saves nothing (and GPUs do not slow down).
+    process several times slower (``benchmarks/speed.py`` measures it). Rounded back to float16,
+    weights below about 6e-8 become 0 (GPUs do not slow down on subnormals anyway).
 
     Args:
         in_channels: channels ``C`` of the input.
@@ -126,10 +128,10 @@ class NonLocalBlock2d(nn.Module):
         floor_affinities: bool = True,
     ) -> None:
         super().__init__()
-        _check_positive_int(in_channels, "in_channels")
+        in_channels = _check_positive_int(in_channels, "in_channels")
         if inter_channels is None:
             inter_channels = max(in_channels // 2, 1)
-        _check_positive_int(inter_channels, "inter_channels")
+        inter_channels = _check_positive_int(inter_channels, "inter_channels")
         if mode not in _MODES:
             raise ValueError(f"mode must be one of {_MODES}, instead got {mode!r}")
         self.in_channels = in_channels

@@ -305,7 +305,7 @@ def encode_pose(
         i = int(torch.nonzero(behind)[0])
         raise ValueError(
             "t_m2c must place the object in front of the camera (z > 0, and along the RoI ray), instead "
-            f"got t_m2c = {t_m2c[i].tolist()} (z_roi = {z_r[i].item():.4g}) at index {i}"
+            f"got t_m2c = {t_m2c[i].tolist()} (z = {t_m2c[i, 2].item():.4g}, z_roi = {z_r[i].item():.4g}) at index {i}"
         )
     _, _, rw, rh = _box_centre_size(boxes)
     fx, fy = K[:, 0, 0], K[:, 1, 1]

@@ -1023,6 +1023,12 @@ def generate_bop_dataset(
             _sync_files()
         for s in sorted(touched | set(done)):
             _merge_scene(split_dir / f"{s:06d}")
+        # Recorded also when the render stops halfway (its images are kept for the resume), and
+        # "unknown" for images found from a manifest that did not record its renderer.
+        recorded = set(rendered_with) | backends_used | ({"unknown"} if skipped and not rendered_with else set())
+        if recorded - set(rendered_with):
+            cfg["rendered_with"] = sorted(recorded)
+            atomic_write_text(manifest_path, json.dumps(cfg, indent=1) + "\n")
 
     if len(backends_used) > 1:  # "auto" resolved differently in different workers
         warnings.warn(
@@ -1036,9 +1042,6 @@ def generate_bop_dataset(
             f"the {len(todo)} new ones with {sorted(backends_used)[0]}: masks and depth may differ by a pixel at "
             f"object edges between them (pass backend= to choose one)", RuntimeWarning, stacklevel=2
         )
-    if backends_used - set(rendered_with):
-        cfg["rendered_with"] = sorted(set(rendered_with) | backends_used)
-        atomic_write_text(manifest_path, json.dumps(cfg, indent=1) + "\n")
     backend_name = sorted(backends_used)[0] if backends_used else backend
     return SynthResult(
         root=root, split_dir=split_dir, num_images=num_images, num_rendered=len(todo), num_skipped=skipped,
