@@ -238,8 +238,10 @@ class TestCreateRenderer:
         r.render(_scene(K_small, **ok))
         bad_K = K_small.copy()
         bad_K[2, 2] = 2.0  # GL reads fx, s, cx, fy, cy only; the ray caster inverts all of K
-        with pytest.raises(ValueError, match=r"scene.K must be \(3, 3\) intrinsics"):
+        with pytest.raises(ValueError, match=r"scene.K must have last row \[0, 0, 1\], instead got \[0.0, 0.0, 2.0\]"):
             r.render(_scene(bad_K, **ok))
+        with pytest.raises(ValueError, match=r"scene.K must have shape \(3, 3\), instead got \(1, 3, 3\)"):
+            r.render(_scene(K_small[None], **ok))
         with pytest.raises(ValueError, match=r"scene.R_m2c must have shape \(2, 3, 3\) \(2 objects, an image of "
                                              r"160x120\), instead got \(1, 3, 3\)"):
             r.render(_scene(K_small, [0, 0], [np.eye(3)], ok["t"]))

@@ -32,8 +32,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 import trimesh
 
+from torchvision_pose._checks import check_intrinsics, check_shape
 from torchvision_pose.render.scenes import Scene
 
 __all__ = [
@@ -303,11 +305,8 @@ class Renderer:
     def _check_scene(self, scene: Scene) -> None:
         # The backends read K differently (GL only fx, s, cx, fy, cy; the ray caster inverts all of
         # it) and zip the per-object arrays: a K or arrays that disagree would draw two images.
-        K = np.asarray(scene.K, dtype=np.float64)
-        if K.shape != (3, 3) or not np.isfinite(K).all() or K[1, 0] != 0 or not np.allclose(K[2], [0, 0, 1]) \
-                or K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise ValueError(f"scene.K must be (3, 3) intrinsics [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, "
-                             f"instead got {scene.K!r}")
+        check_intrinsics(check_shape(torch.from_numpy(np.asarray(scene.K, dtype=np.float64)), (3, 3), "scene.K"),
+                         "scene.K")
         n = len(scene.object_indices)
         for name, value, shape in (("R_m2c", scene.R_m2c, (n, 3, 3)), ("t_m2c", scene.t_m2c, (n, 3)),
                                    ("background", scene.background, (scene.height, scene.width, 3))):
