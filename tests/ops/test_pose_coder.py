@@ -140,8 +140,8 @@ class TestPoseCoder:
         K = make_K(dtype=torch.float16)
         box = torch.tensor([[300.0, 220.0, 340.0, 260.0]], dtype=torch.float16)  # centred: R_roi = I
         code = torch.tensor([[260.0, 0.0, 0.0, 0.0, 260.0, 0.0]], dtype=torch.float16)
-        R, _ = decode_pose(code, torch.zeros(1, 3, dtype=torch.float16), box, K, torch.tensor([0.1], dtype=torch.float16),
-                           rotation_repr="6d")
+        R, _ = decode_pose(code, torch.zeros(1, 3, dtype=torch.float16), box, K,
+                           torch.tensor([0.1], dtype=torch.float16), rotation_repr="6d")
         torch.testing.assert_close(R[0].float(), torch.eye(3), atol=1e-3, rtol=0)
 
     @pytest.mark.parametrize("rotation_repr", REPRS)
@@ -456,7 +456,8 @@ class TestDepthPrior:
         K = make_K()
         box = torch.tensor([[570.0, 390.0, 670.0, 490.0]], dtype=torch.float64)  # centred on (620, 440)
         coder = PoseCoder(depth_prior="roi")
-        _, t = coder.decode(*coder.box_only_code(1, dtype=torch.float64), box, K, torch.tensor([0.1], dtype=torch.float64))
+        _, t = coder.decode(*coder.box_only_code(1, dtype=torch.float64), box, K,
+                            torch.tensor([0.1], dtype=torch.float64))
         ray = np.array([0.5, 1 / 3, 1.0])
         expected_distance = 0.1 * 600 / 100 * np.dot(ray, ray) ** 0.75
         assert torch.linalg.vector_norm(t).item() == pytest.approx(expected_distance, rel=1e-12)

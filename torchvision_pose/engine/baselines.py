@@ -158,8 +158,9 @@ def pose_errors_on_gt_boxes(model: torch.nn.Module, dataset: Any, device: torch.
         sizes.append(wh.prod(dim=-1).sqrt())
     if not R_pred:
         nan = float("nan")
-        return {"median_rotation_error_deg": nan, "median_rotation_error_sym_deg": nan, "median_translation_error_m": nan,
-                "rotation_error_below_30deg": nan, "num_instances": 0, "per_class": {}, "by_box_size": []}
+        return {"median_rotation_error_deg": nan, "median_rotation_error_sym_deg": nan,
+                "median_translation_error_m": nan, "rotation_error_below_30deg": nan, "num_instances": 0,
+                "per_class": {}, "by_box_size": []}
     Rp, Rg, t, lab = torch.cat(R_pred), torch.cat(R_gt), torch.cat(trans), torch.cat(labels)
     size = torch.cat(sizes)
     r = rotation_error(Rp, Rg)

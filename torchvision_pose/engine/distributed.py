@@ -85,9 +85,8 @@ def setup_distributed(device: str = "auto") -> DistInfo:
     if local_world_size > 1 and device.startswith("cuda:"):
         # Every process of the node would take that one GPU, and NCCL fails obscurely on the duplicate.
         raise ValueError(f"device {device!r} names one GPU for all {local_world_size} processes of torchrun on "
-                         "this node: use 'cuda' "
-                         "(or 'auto'), which gives each process its LOCAL_RANK's GPU, and CUDA_VISIBLE_DEVICES to "
-                         "choose the GPUs")
+                         "this node: use 'cuda' (or 'auto'), which gives each process its LOCAL_RANK's GPU, and "
+                         "CUDA_VISIBLE_DEVICES to choose the GPUs")
     dev = resolve_device(device, local_rank)
     if world_size <= 1:
         return DistInfo(device=dev)

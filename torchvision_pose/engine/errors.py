@@ -37,6 +37,7 @@ class FeatureCacheTooLargeError(MemoryError):
 
 
 USER_ERRORS: tuple[type[BaseException], ...] = (
-    CheckpointError, NonFiniteLossError, FeatureCacheTooLargeError, FileNotFoundError, FileExistsError, NotADirectoryError, PermissionError,
+    CheckpointError, NonFiniteLossError, FeatureCacheTooLargeError, FileNotFoundError, FileExistsError,
+    NotADirectoryError, PermissionError,
     ValueError, TypeError,
 )

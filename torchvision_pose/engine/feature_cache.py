@@ -112,7 +112,8 @@ def cache_pose_features(model: nn.Module, dataset: Any, *, copies: int = 1, seed
         max_bytes: the most the cache may hold; after each image its size is estimated as the
             items so far plus the largest one's size for each item still to come, and a larger one
             raises :class:`~torchvision_pose.engine.errors.FeatureCacheTooLargeError` (a
-            ``MemoryError``) before the rest is computed. Default: the host memory available now (``MemAvailable``),
+            ``MemoryError``) before the rest is computed. Default: the host memory available now
+            (``MemAvailable``),
             shared by the node's processes (torchrun's ``LOCAL_WORLD_SIZE``); none where unknown.
 
     Returns:

@@ -335,9 +335,9 @@ class PoseRCNN(FasterRCNN):
             ``pose_head_channels`` and ``pose_representation_size`` size the default head only:
             they are ignored with a given ``pose_head`` (but for ``pose_representation_size``
             sizing the default predictor's input when that head has no ``out_channels``), with
-            ``box_only_pose`` and (the first) with ``non_local=False``, so that one set of arguments builds every variant (the
-            options that would change a given head's function, ``non_local_scale``,
-            ``pose_roi_output_size``, are refused there instead).
+            ``box_only_pose`` and (the first) with ``non_local=False``, so that one set of
+            arguments builds every variant (the options that would change a given head's function,
+            ``non_local_scale``, ``pose_roi_output_size``, are refused there instead).
         class_agnostic_pose: one pose code for all classes instead of one per class (the default
             predictor's; a given ``pose_predictor`` must then be class-agnostic itself).
         box_only_pose: the box-only baseline (:class:`BoxOnlyPosePredictor`, no learned pose).

@@ -154,7 +154,7 @@ def _check_rotations(R: object, name: str) -> Tensor:
     is off by more than ``ROTATION_ATOL``: check them in float32 at their own precision.
     """
     R = check_tensor(R, name)
-    if R.dtype in (torch.float16, torch.bfloat16):
+    if R.dtype in _HALF_DTYPES:
         check_rotations(R.float(), name, atol=max(ROTATION_ATOL, 8 * torch.finfo(R.dtype).eps))
         return R
     return check_rotations(R, name)
