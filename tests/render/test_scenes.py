@@ -187,6 +187,29 @@ class TestTabletop:
         with pytest.raises(ValueError, match="K must have shape"):
             sample_tabletop_scene(rng, objects, np.eye(2), W, H, num_objects=1)
 
+    @pytest.mark.parametrize("sampler", ["tabletop", "full"])
+    def test_bad_camera(self, demo, K_small, sampler):
+        # The renderer's intrinsics checks, so that no scene is sampled that it would refuse to draw.
+        _, objects = demo
+        sample = sample_tabletop_scene if sampler == "tabletop" else sample_full_scene
+        rng = np.random.default_rng(0)
+        K_shear = K_small.copy()
+        K_shear[1, 0] = 0.5
+        K_last = K_small.copy()
+        K_last[2] = [0.0, 0.0, 2.0]
+        K_nan = K_small.copy()
+        K_nan[0, 2] = np.nan
+        K_neg = K_small.copy()
+        K_neg[1, 1] = -K_neg[1, 1]
+        for K, message in ((K_shear, "upper triangular"), (K_last, r"last row \[0, 0, 1\]"), (K_nan, "finite"),
+                           (K_neg, "positive focal lengths")):
+            with pytest.raises(ValueError, match=f"^K must .*{message}"):
+                sample(rng, objects, K, W, H, num_objects=1)
+        for width, height, name, value in ((0, H, "width", "0"), (W, 240.5, "height", "240.5"),
+                                           (True, H, "width", "True")):
+            with pytest.raises(ValueError, match=f"^{name} must be a positive int, instead got {value}$"):
+                sample(rng, objects, K_small, width, height, num_objects=1)
+
 
 class TestFull:
     def test_rotations_spread(self, demo, K_small):

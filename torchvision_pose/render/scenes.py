@@ -30,8 +30,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 import trimesh
 
+from torchvision_pose._checks import check_intrinsics, check_positive_int
 from torchvision_pose.render.backgrounds import ImageFolder, procedural_texture
 
 __all__ = [
@@ -281,13 +283,14 @@ class SceneObject:
 
 
 def _check_camera(K: np.ndarray, width: int, height: int) -> np.ndarray:
+    # The same tests as the renderer's (``check_intrinsics``: finite, last row [0, 0, 1], upper
+    # triangular, positive focal lengths), so that a scene sampled here is one the renderer draws.
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3):
         raise ValueError(f"K must have shape (3, 3), instead got {K.shape}")
-    if not (K[0, 0] > 0 and K[1, 1] > 0):
-        raise ValueError(f"K must have positive focal lengths, instead got fx={K[0, 0]}, fy={K[1, 1]}")
-    if int(width) <= 0 or int(height) <= 0:
-        raise ValueError(f"width and height must be positive, instead got {width} x {height}")
+    check_intrinsics(torch.from_numpy(K), "K")
+    check_positive_int(width, "width")
+    check_positive_int(height, "height")
     return K
 
 
