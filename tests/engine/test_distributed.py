@@ -99,3 +99,39 @@ def test_ddp_on_two_gloo_processes_equals_one_process_on_the_global_batch(tmp_pa
         assert ddp["losses"][k] == pytest.approx(v, rel=1e-6, abs=1e-9), k
     assert torch.allclose(torch.tensor(ddp["weight"]), model.lin.weight, atol=1e-6)
     assert torch.allclose(torch.tensor(ddp["bias"]), model.lin.bias, atol=1e-6)
+
+
+# Runs under torchrun with a default group that times out after 2 s; rank 0 is 4 s late to each barrier.
+WAIT_SCRIPT = textwrap.dedent("""
+    import datetime, json, os, time, torch.distributed as dist
+    from torchvision_pose.engine.distributed import barrier, setup_distributed
+
+    dist.init_process_group("gloo", timeout=datetime.timedelta(seconds=2))
+    info = setup_distributed("cpu", long_wait_timeout=datetime.timedelta(seconds=60))
+    seen = {{}}
+    for name, long_wait in (("long", True), ("default", False)):  # the default group's last: it breaks
+        if info.is_main:
+            time.sleep(4)
+        try:
+            barrier(info, long_wait=long_wait)
+            seen[name] = "passed"
+        except RuntimeError as e:
+            seen[name] = "timed out" if "Timed out" in str(e) else "failed: " + str(e)[:200]
+            break
+    json.dump(seen, open({out!r} + str(info.rank), "w"))
+    os._exit(0)  # no teardown of a group whose barrier failed
+""")
+
+
+@pytest.mark.slow
+def test_long_wait_barrier_outlasts_the_default_groups_timeout(tmp_path):
+    # The other ranks wait for rank 0 to render a dataset through the long-wait group: a wait
+    # longer than the default group's timeout passes there and fails on the default group.
+    out = tmp_path / "wait.json"
+    script = tmp_path / "wait.py"
+    script.write_text(WAIT_SCRIPT.format(out=str(out)))
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                           str(script)], capture_output=True, text=True, env=tiny.subprocess_env(), timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    waiter = json.loads(Path(str(out) + "1").read_text())  # rank 1 waited for rank 0 twice
+    assert waiter == {"long": "passed", "default": "timed out"}

@@ -4,13 +4,18 @@ The same command runs as one process or under ``torchrun --nproc_per_node N``: t
 environment (``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``, ``MASTER_ADDR``/``MASTER_PORT``) selects
 distributed mode, with NCCL when each process has a GPU and Gloo on CPU. Only rank 0 logs and
 writes checkpoints; losses and evaluation results are reduced across ranks.
+
+Waits that can outlast the process group's timeout (NCCL's default is 10 minutes), such as the
+other ranks waiting while rank 0 renders a synthetic dataset, go through a second, Gloo group
+with a timeout of their own (:data:`LONG_WAIT_TIMEOUT`, ``barrier(info, long_wait=True)``).
 """
 
 from __future__ import annotations
 
 import os
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from datetime import timedelta
 from typing import Any
 
 import torch
@@ -19,6 +24,7 @@ from torch import nn
 
 __all__ = [
     "DistInfo",
+    "LONG_WAIT_TIMEOUT",
     "setup_distributed",
     "cleanup_distributed",
     "resolve_device",
@@ -41,6 +47,8 @@ class DistInfo:
     local_rank: int = 0
     device: torch.device = torch.device("cpu")
     backend: str | None = None
+    #: The Gloo group of ``barrier(info, long_wait=True)`` (``None``: the default group's barrier).
+    wait_group: Any = field(default=None, compare=False, repr=False)
 
     @property
     def is_main(self) -> bool:
@@ -72,11 +80,19 @@ def resolve_device(name: str = "auto", local_rank: int = 0) -> torch.device:
     return device
 
 
-def setup_distributed(device: str = "auto") -> DistInfo:
+#: How long ``barrier(info, long_wait=True)`` waits for the slowest rank: a day, for a rank 0
+#: rendering a large synthetic dataset. A rank that fails ends the others sooner: torchrun stops
+#: every process of the job when one exits with an error.
+LONG_WAIT_TIMEOUT = timedelta(hours=24)
+
+
+def setup_distributed(device: str = "auto", *, long_wait_timeout: timedelta = LONG_WAIT_TIMEOUT) -> DistInfo:
     """Join the process group torchrun describes (if any) and pick this process's device.
 
     Without torchrun's environment this returns a single-process :class:`DistInfo` and starts
-    nothing.
+    nothing. Under torchrun it also makes the Gloo group of ``barrier(info, long_wait=True)``,
+    with ``long_wait_timeout``; a process group the caller started already is joined as it is
+    (its backend and timeout kept).
     """
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -95,7 +111,10 @@ def setup_distributed(device: str = "auto") -> DistInfo:
         torch.cuda.set_device(dev)
     if not dist.is_initialized():
         dist.init_process_group(backend=backend, rank=rank, world_size=world_size)
-    return DistInfo(rank=rank, world_size=world_size, local_rank=local_rank, device=dev, backend=backend)
+    # Every rank makes it here, together (new_group is collective), and before any long wait.
+    wait_group = dist.new_group(backend="gloo", timeout=long_wait_timeout)
+    return DistInfo(rank=rank, world_size=world_size, local_rank=local_rank, device=dev, backend=backend,
+                    wait_group=wait_group)
 
 
 def cleanup_distributed(info: DistInfo, *, wait: bool = True) -> None:
@@ -112,10 +131,18 @@ def cleanup_distributed(info: DistInfo, *, wait: bool = True) -> None:
         dist.destroy_process_group()
 
 
-def barrier(info: DistInfo) -> None:
-    """Wait for every rank (no-op for a single process)."""
+def barrier(info: DistInfo, *, long_wait: bool = False) -> None:
+    """Wait for every rank (no-op for a single process).
+
+    With ``long_wait``, on the Gloo group :func:`setup_distributed` made, which waits up to its
+    ``long_wait_timeout`` (:data:`LONG_WAIT_TIMEOUT`) rather than the default group's timeout:
+    for a wait behind work that only one rank does (rendering, a download).
+    """
     if info.distributed:
-        dist.barrier()
+        if long_wait and info.wait_group is not None:
+            dist.barrier(group=info.wait_group)
+        else:
+            dist.barrier()
 
 
 def reduce_mean(values: Mapping[str, torch.Tensor | float], info: DistInfo) -> dict[str, float]:

@@ -101,7 +101,8 @@ def build_datasets(cfg: TrainConfig, dist: DistInfo = DistInfo(), *, objects: Ob
     """The training and validation datasets a configuration asks for.
 
     A synthetic dataset is rendered by rank 0 into ``cfg.data`` (default ``OUTPUT/data``) while
-    the other ranks wait, then reused by later runs with the same settings.
+    the other ranks wait (``barrier(dist, long_wait=True)``: up to a day, not the process
+    group's timeout), then reused by later runs with the same settings.
     """
     root = cfg.data
     if cfg.dataset == "synthetic":
@@ -114,7 +115,7 @@ def build_datasets(cfg: TrainConfig, dist: DistInfo = DistInfo(), *, objects: Ob
         if dist.is_main:
             gen_objects = generate_synthetic(root, splits=splits, width=w, height=h, sampler=cfg.synthetic_sampler,
                                              seed=cfg.seed, progress=cfg.progress)
-        barrier(dist)
+        barrier(dist, long_wait=True)  # rendering can take hours: longer than NCCL's 10-minute timeout
         if gen_objects is None:
             gen_objects = generate_synthetic(root, splits=splits, width=w, height=h, sampler=cfg.synthetic_sampler,
                                              seed=cfg.seed, progress=False)  # already there: a quick check
