@@ -97,6 +97,27 @@ def test_sigkilled_run_resumes_to_the_same_weights(tmp_path, tmp_path_factory):
     assert json.loads((out / "summary.json").read_text())["mean_step_time_s"] == summary["mean_step_time_s"]
 
 
+def test_synthetic_run_records_its_data_folder_and_a_resume_elsewhere_reads_it(tmp_path):
+    # Without --data the images go to OUTPUT/data; the run records that folder, so its resume into
+    # another --output reads those images instead of rendering them again into the new folder.
+    run_a, run_b = tmp_path / "a", tmp_path / "b"
+    args = tiny.train_args(run_a, tmp_path / "unused", iterations=2)
+    i = args.index("--data")
+    del args[i:i + 2]
+    with tiny.one_thread():
+        assert main(args) == 0
+    data = run_a / "data"
+    assert (data / "train").is_dir()
+    assert yaml.safe_load((run_a / "config.yaml").read_text())["data"] == str(data.resolve())
+    assert load_checkpoint(run_a / "checkpoint.pt")["config"]["data"] == str(data.resolve())
+    rendered = sorted(p.stat().st_mtime_ns for p in data.rglob("*") if p.is_file())
+    with tiny.one_thread():
+        assert main(["train", "--resume", str(run_a / "checkpoint.pt"), "--output", str(run_b)]) == 0
+    assert (run_b / "checkpoint.pt").exists() and not (run_b / "data").exists()
+    assert sorted(p.stat().st_mtime_ns for p in data.rglob("*") if p.is_file()) == rendered  # read, not rewritten
+    assert yaml.safe_load((run_b / "config.yaml").read_text())["data"] == str(data.resolve())
+
+
 def test_resume_of_another_runs_checkpoint_into_a_run_folder_is_refused(tmp_path, tmp_path_factory, capsys):
     import shutil
 

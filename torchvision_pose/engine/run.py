@@ -243,7 +243,10 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
     # without `resume`, `tvpose train --config OUTPUT/config.yaml` repeats the run, resumed or not;
     # with absolute paths, `tvpose eval` and `export` find its data, and the YAML file its --init,
     # from any working directory.
-    recorded = cfg.replace(resume=None, data=_absolute(cfg.data), output=_absolute(cfg.output),
+    # A synthetic run records the folder it rendered into, so that its resume into another
+    # --output, or a repeat from its config.yaml, reads those images rather than rendering them again.
+    data_root = cfg.data or (str(output / "data") if cfg.dataset == "synthetic" else None)
+    recorded = cfg.replace(resume=None, data=_absolute(data_root), output=_absolute(cfg.output),
                            init=_absolute(cfg.init))
     if dist.is_main:
         output.mkdir(parents=True, exist_ok=True)
