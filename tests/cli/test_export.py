@@ -89,6 +89,33 @@ def test_a_traced_export_refuses_images_of_another_size(tmp_path, tmp_path_facto
                    .values()) < 1e-4
 
 
+class _ReadsKAsNumbers(torch.nn.Module):
+    """A pose model that reads the camera as Python numbers: a trace records them as constants."""
+
+    def forward(self, images, intrinsics):
+        fx = float(intrinsics[0][0, 0])
+        zero = images[0].mean() * 0
+        return [{"boxes": torch.tensor([[1.0, 1.0, 9.0, 9.0]]) + zero, "labels": torch.ones(1, dtype=torch.int64),
+                 "scores": torch.ones(1) + zero, "rotations": torch.eye(3)[None] + zero,
+                 "quaternions": torch.tensor([[1.0, 0.0, 0.0, 0.0]]) + zero,
+                 "translations": torch.tensor([[0.0, 0.0, fx / 1000]]) + zero}]
+
+
+def test_a_trace_that_fixed_the_camera_is_refused(tmp_path):
+    # The example's K gives the same output traced and eager; the second input's other K shows
+    # the trace ignoring it, so the export fails and leaves no file.
+    from torchvision_pose.engine.export import ExportError, export_model
+    from torchvision_pose.objects import ObjectSet
+
+    objects = ObjectSet.from_points([torch.rand(50, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))],
+                                    ["cube"])
+    K = torch.tensor([[100.0, 0.0, 20.0], [0.0, 100.0, 15.0], [0.0, 0.0, 1.0]])
+    with pytest.raises(ExportError, match=r"does not reproduce eager mode on a second input \(the example mirrored, "
+                                          r"another K\): largest differences \{'translations': 0\.02[45]"):
+        export_model(_ReadsKAsNumbers(), objects, tmp_path / "m.pt", (torch.rand(3, 30, 40), K), method="trace")
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_a_run_on_real_data_not_on_disk_needs_an_example(tmp_path_factory):
     from torchvision_pose.engine.export import example_input
 

@@ -16,8 +16,8 @@ TorchScript-based exporter (tracing, opset 17). A traced export may be specific 
 image size (the tracer can record size-dependent values of the resize as constants) but not to its
 content: the number of detections, boxes and poses are computed by the exported graph. A traced
 TorchScript export refuses images of another size (a scripted check around the trace; an ONNX
-graph has fixed input sizes). Every export is run on the example and on the example mirrored, and
-compared with eager mode on both, before it is reported as done.
+graph has fixed input sizes). Every export is run on the example and on the example mirrored
+with another camera, and compared with eager mode on both, before it is reported as done.
 """
 
 from __future__ import annotations
@@ -84,11 +84,20 @@ class _FixedSize(nn.Module):
         return self.traced(image, K)
 
 
+_SECOND_INPUT = "a second input (the example mirrored, another K)"
+
+
 def _second_input(example: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
-    """Another input of the example's size, other content (the image mirrored, the same camera):
-    the check on it catches what a trace may have fixed to the example (a number of detections)."""
+    """Another input of the example's size, other content and camera: the image mirrored, the
+    focal lengths 1.25 times the example's and the principal point mirrored with it. The check
+    on it catches what a trace may have fixed to the example (a number of detections, a camera
+    read as Python numbers)."""
     image, K = example
-    return torch.flip(image, dims=[-1]).contiguous(), K
+    K2 = K.clone()
+    K2[0, 0] *= 1.25
+    K2[1, 1] *= 1.25
+    K2[0, 2] = (image.shape[-1] - 1) - K[0, 2]
+    return torch.flip(image, dims=[-1]).contiguous(), K2
 
 
 @dataclass
@@ -236,7 +245,7 @@ def export_model(
                               num_detections=int(expected[0].shape[0]))
         if actual is not None:
             _check(result, expected, actual, atol, tmp)
-            _check(result, expected_second, actual_second, atol, tmp, what="a second input (the example mirrored)")
+            _check(result, expected_second, actual_second, atol, tmp, what=_SECOND_INPUT)
         meta = _metadata(objects, (image, K), "trace", format)
         path.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")
     if result.num_detections == 0:
@@ -281,7 +290,7 @@ def _torchscript_attempt(wrapper: PoseExportModule, example: tuple[Tensor, Tenso
         raise ExportError(f"{name}: {_first_line(e)}") from e
     result = ExportResult(path=tmp, format="torchscript", method=method, num_detections=int(expected[0][0].shape[0]))
     _check(result, expected[0], actual, atol, tmp)
-    _check(result, expected[1], actual_second, atol, tmp, what="a second input (the example mirrored)")
+    _check(result, expected[1], actual_second, atol, tmp, what=_SECOND_INPUT)
     try:
         with _quiet():
             torch.jit.save(exported, str(tmp), _extra_files={"tvpose.json": json.dumps(
