@@ -107,8 +107,8 @@ def test_a_trace_that_fixed_the_camera_is_refused(tmp_path):
     from torchvision_pose.engine.export import ExportError, export_model
     from torchvision_pose.objects import ObjectSet
 
-    objects = ObjectSet.from_points([torch.rand(50, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))],
-                                    ["cube"])
+    points = torch.rand(50, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    objects = ObjectSet.from_points([points], ["cube"])
     K = torch.tensor([[100.0, 0.0, 20.0], [0.0, 100.0, 15.0], [0.0, 0.0, 1.0]])
     with pytest.raises(ExportError, match=r"does not reproduce eager mode on a second input \(the example mirrored, "
                                           r"another K\): largest differences \{'translations': 0\.02[45]"):
