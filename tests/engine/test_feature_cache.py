@@ -374,3 +374,7 @@ def test_epochs_count_passes_over_the_images_not_the_cached_draws(tmp_path, tmp_
         # 8 images, batch 2, 2 draws each: one epoch is 4 steps, not the 8 of a pass over the draws.
         result = train(_pose_stage(tmp_path, init, data_dir(tmp_path_factory), "epoch", None, epochs=1))
     assert result.step == 4
+    # The checkpoint's epoch (that of the next step) counts the same passes: the run did one.
+    from torchvision_pose.engine.checkpoint import load_checkpoint
+
+    assert load_checkpoint(result.checkpoint)["epoch"] == 1

@@ -373,7 +373,7 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
             return
         state = ckpt_io.make_checkpoint(
             model, builder=cfg.model, builder_kwargs=builder_kwargs, objects=objects,
-            config=recorded.to_dict(), step=step, epoch=step // sampler.batches_per_epoch, optimizer=optimizer,
+            config=recorded.to_dict(), step=step, epoch=step // per_epoch, optimizer=optimizer,
             scheduler=scheduler, scaler=scaler, rng=rng, metrics=state.metrics, losses=state.losses,
             step_time=state.step_time_record(earlier_step_time), train_images=len(data.train),  # type: ignore[arg-type]
             evaluation_pending=state.evaluation_pending,
