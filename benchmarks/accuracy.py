@@ -54,6 +54,7 @@ pose loss reaches the backbone, ``cpu-long-det3x-more``, its control, on the fro
 ``cpu-long-data4x`` gives det3x-long's iterations (1,800 detector, 14,700 pose) four times the
 training images, with its own detector: whether more data closes the train/test gap;
 ``cpu-long-data4x-long`` continues each of its runs for 14,700 iterations more, as det3x-long did.
+``cpu-long-data4x-longer`` continues those for 14,700 more (44,100 pose iterations in all).
 ``--runs-from`` takes the finished runs of an earlier results file (its ``runs``) into the work
 folder, so that a report can add seeds or variants to a committed one without training its runs
 again (on another machine, or after the work folder is gone): each imported run is checked against
@@ -313,6 +314,14 @@ BUDGETS["cpu-long-data4x-long"] = _continued(
     "cpu-long-data4x", "each data4x run continued for 14,700 iterations on its frozen detector's cached features at "
     "the pose stage's peak learning rate (AdamW 1e-3, a fresh warm-up and cosine; 29,400 pose iterations in all)",
     _continuing_stage("long", "pose", iterations=14700, eval_every=2100, lr=1e-3, feature_cache=1,
+                      checkpoint_every=1000))
+# data4x-long took the test images' GT-box rotation from 15.0 to 13.4 deg (seed 1; train images
+# 11.7 -> 11.1): whether a third stage of the same length still lowers it, or the head has
+# reached what these features give (the rotation target is 10).
+BUDGETS["cpu-long-data4x-longer"] = _continued(
+    "cpu-long-data4x-long", "each data4x-long run continued for 14,700 more iterations on the same cached features "
+    "and schedule (AdamW 1e-3, a fresh warm-up and cosine; 44,100 pose iterations in all)",
+    _continuing_stage("longer", "pose", iterations=14700, eval_every=2100, lr=1e-3, feature_cache=1,
                       checkpoint_every=1000))
 
 

@@ -587,3 +587,30 @@ def test_the_more_data_continuation_doubles_its_pose_stage_as_det3x_long_did(tmp
     assert (cfg.iterations, cfg.lr, cfg.trainable, cfg.feature_cache) == (14700, 1e-3, "pose", 1)
     with pytest.raises(FileNotFoundError, match=r"continues the runs of budget 'cpu-long-data4x', whose run of seed 1"):
         acc._stage_configs("tabletop", "cpu-long-data4x-long", 1, "roi_nl_7x7", tmp_path, "cpu")
+
+
+def test_the_third_pose_stage_continues_the_continued_runs(tmp_path):
+    # A continuation of a continuation: from data4x-long's last checkpoint (its "long" stage), on
+    # data4x's data, the same stage again but for its name.
+    acc = _load_module()
+    longer, cont = acc.BUDGETS["cpu-long-data4x-longer"], acc.BUDGETS["cpu-long-data4x-long"]
+    assert longer["continues_runs"] == "cpu-long-data4x-long"
+    assert all(longer[k] == acc.BUDGETS["cpu-long-data4x"][k] for k in acc.CONTINUED_RUN_KEYS)
+    (stage,), (previous,) = longer["stages"], cont["stages"]
+    assert stage["name"] == "longer" and {k: v for k, v in stage.items() if k != "name"} == {
+        k: v for k, v in previous.items() if k != "name"}
+    (cfg,) = acc._stage_configs("tabletop", "cpu-long-data4x-longer", 1, "roi_nl_7x7", tmp_path, "cpu",
+                                check_files=False)
+    root = tmp_path / "tabletop"
+    assert Path(cfg.init) == root / "cpu-long-data4x-long" / "seed1" / "roi_nl_7x7" / "long" / "checkpoint.pt"
+    assert Path(cfg.data) == root / "cpu-long-data4x" / "data_seed1"
+    assert Path(cfg.output) == root / "cpu-long-data4x-longer" / "seed1" / "roi_nl_7x7" / "longer"
+    # The first unfinished run of the chain is named, with the command that trains it.
+    with pytest.raises(FileNotFoundError, match=r"continues the runs of budget 'cpu-long-data4x', whose run "):
+        acc._stage_configs("tabletop", "cpu-long-data4x-longer", 1, "roi_nl_7x7", tmp_path, "cpu")
+    first = root / "cpu-long-data4x" / "seed1" / "roi_nl_7x7"
+    first.mkdir(parents=True)
+    (first / "result.json").write_text("{}")
+    with pytest.raises(FileNotFoundError, match=r"continues the runs of budget 'cpu-long-data4x-long', whose run .*"
+                                                r"--budget cpu-long-data4x-long --seeds 1 --variants roi_nl_7x7"):
+        acc._stage_configs("tabletop", "cpu-long-data4x-longer", 1, "roi_nl_7x7", tmp_path, "cpu")
