@@ -111,8 +111,9 @@ def setup_distributed(device: str = "auto", *, long_wait_timeout: timedelta = LO
         torch.cuda.set_device(dev)
     if not dist.is_initialized():
         dist.init_process_group(backend=backend, rank=rank, world_size=world_size)
-    # Every rank makes it here, together (new_group is collective), and before any long wait.
-    wait_group = dist.new_group(backend="gloo", timeout=long_wait_timeout)
+    # Every rank makes it here, together (new_group is collective), and before any long wait. A
+    # build without Gloo waits on the default group (its timeout).
+    wait_group = dist.new_group(backend="gloo", timeout=long_wait_timeout) if dist.is_gloo_available() else None
     return DistInfo(rank=rank, world_size=world_size, local_rank=local_rank, device=dev, backend=backend,
                     wait_group=wait_group)
 
