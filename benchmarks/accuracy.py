@@ -550,14 +550,14 @@ def _legacy_step_time(stage_dir: Path) -> float | None:
 
 def _val_curve(stage_dir: Path) -> list[dict[str, float]]:
     """The stage's periodic evaluations (``eval_every``) from its ``metrics.csv``: step, median
-    rotation error (deg) and ADD AUC on the test split's detections."""
+    rotation (deg) and translation (m) errors, ADD and ADD-S AUC on the test split's detections."""
     from torchvision_pose.engine.run_log import read_metrics_csv
 
     path = stage_dir / "metrics.csv"
     if not path.exists():
         return []
     wanted = {"val/median_rotation_error_deg": "median_rotation_error_deg", "val/auc_add": "auc_add",
-              "val/auc_adds": "auc_adds"}
+              "val/auc_adds": "auc_adds", "val/median_translation_error_m": "median_translation_error_m"}
     points: dict[int, dict[str, float]] = {}
     for row in read_metrics_csv(path):
         if row["tag"] in wanted:

@@ -419,6 +419,20 @@ def test_without_full_model_runs_a_stand_in_gives_the_floor_and_meets_the_target
                         "(roi_nl_7x7 52.9, roi_7x7 50.4); median rotation error 17.7 deg vs 19.0")
 
 
+def test_a_stages_curve_holds_its_periodic_evaluations(tmp_path):
+    acc = _load_module()
+    rows = ["step,tag,value", "10,train/loss,0.5", "20,val/auc_add,40.0", "20,val/auc_adds,70.0",
+            "20,val/median_rotation_error_deg,30.0", "20,val/median_translation_error_m,0.04", "20,val/auc_proj,1.0",
+            "40,val/auc_add,50.0", "40,val/median_translation_error_m,0.03"]
+    (tmp_path / "metrics.csv").write_text("\n".join(rows) + "\n")
+    assert acc._val_curve(tmp_path) == [
+        {"step": 20, "auc_add": 40.0, "auc_adds": 70.0, "median_rotation_error_deg": 30.0,
+         "median_translation_error_m": 0.04},
+        {"step": 40, "auc_add": 50.0, "median_translation_error_m": 0.03},  # what was logged: no matches, no medians
+    ]
+    assert acc._val_curve(tmp_path / "none") == []
+
+
 def test_a_variant_adds_its_model_kwargs_to_the_budgets(tmp_path):
     acc = _load_module()
     configs = acc._stage_configs("tabletop", "smoke", 0, "roi_nl_scaled", tmp_path, "cpu")
