@@ -101,37 +101,80 @@ def test_ddp_on_two_gloo_processes_equals_one_process_on_the_global_batch(tmp_pa
     assert torch.allclose(torch.tensor(ddp["bias"]), model.lin.bias, atol=1e-6)
 
 
-# Runs under torchrun with a default group that times out after 2 s; rank 0 is 4 s late to each barrier.
+# Runs under torchrun with a default group that times out after 2 s; rank 0 is 4 s late to each wait.
 WAIT_SCRIPT = textwrap.dedent("""
     import datetime, json, os, time, torch.distributed as dist
-    from torchvision_pose.engine.distributed import barrier, setup_distributed
+    from torchvision_pose.engine.distributed import barrier, main_process_first, setup_distributed
 
     dist.init_process_group("gloo", timeout=datetime.timedelta(seconds=2))
-    info = setup_distributed("cpu", long_wait_timeout=datetime.timedelta(seconds=60))
-    seen = {{}}
-    for name, long_wait in (("long", True), ("default", False)):  # the default group's last: it breaks
+    info = setup_distributed("cpu")
+    seen = {{"backend": info.backend}}
+    with main_process_first(info, timeout=datetime.timedelta(seconds=60)):
         if info.is_main:
             time.sleep(4)
-        try:
-            barrier(info, long_wait=long_wait)
-            seen[name] = "passed"
-        except RuntimeError as e:
-            seen[name] = "timed out" if "Timed out" in str(e) else "failed: " + str(e)[:200]
-            break
+        seen["block_ended"] = time.time()
+    try:  # the default group's wait last: its failure breaks the group
+        if info.is_main:
+            time.sleep(4)
+        barrier(info)
+        seen["default"] = "passed"
+    except RuntimeError as e:
+        seen["default"] = "timed out" if "Timed out" in str(e) else "failed: " + str(e)[:200]
     json.dump(seen, open({out!r} + str(info.rank), "w"))
     os._exit(0)  # no teardown of a group whose barrier failed
 """)
 
 
 @pytest.mark.slow
-def test_long_wait_barrier_outlasts_the_default_groups_timeout(tmp_path):
-    # The other ranks wait for rank 0 to render a dataset through the long-wait group: a wait
-    # longer than the default group's timeout passes there and fails on the default group.
+def test_main_process_first_outlasts_the_default_groups_timeout(tmp_path):
+    # Rank 1 waits for rank 0's block (4 s) on main_process_first's own group and runs its block
+    # after; the same wait on the default group (2 s timeout) fails. A group the caller started
+    # is used as it is.
     out = tmp_path / "wait.json"
     script = tmp_path / "wait.py"
     script.write_text(WAIT_SCRIPT.format(out=str(out)))
     proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
                            str(script)], capture_output=True, text=True, env=tiny.subprocess_env(), timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    waiter = json.loads(Path(str(out) + "1").read_text())  # rank 1 waited for rank 0 twice
-    assert waiter == {"long": "passed", "default": "timed out"}
+    main, waiter = (json.loads(Path(f"{out}{r}").read_text()) for r in (0, 1))
+    assert main["backend"] == waiter["backend"] == "gloo"
+    assert waiter["block_ended"] >= main["block_ended"]
+    assert waiter["default"] == "timed out"
+
+
+def test_main_process_first_in_one_process_just_runs_the_block():
+    from torchvision_pose.engine.distributed import main_process_first
+
+    ran = []
+    with main_process_first(DistInfo()):
+        ran.append(1)
+    assert ran == [1]
+
+
+def test_build_datasets_renders_in_main_process_first(tmp_path, monkeypatch):
+    # Rank 0 renders a synthetic dataset inside main_process_first (the other ranks' long wait),
+    # and only rank 0 shows the progress bar.
+    import contextlib
+
+    import torchvision_pose.engine.run as run
+    from torchvision_pose.engine.config import TrainConfig
+
+    calls = []
+
+    @contextlib.contextmanager
+    def recording(info):
+        calls.append(("enter", info.rank))
+        yield
+        calls.append(("exit", info.rank))
+
+    def fake_generate(root, **kwargs):
+        calls.append(("render", kwargs["progress"]))
+        return "objects"
+
+    monkeypatch.setattr(run, "main_process_first", recording)
+    monkeypatch.setattr(run, "generate_synthetic", fake_generate)
+    cfg = TrainConfig.from_dict({"dataset": "synthetic", "output": str(tmp_path), "val_split": None, "progress": True})
+    for rank in (0, 1):
+        data = run.build_datasets(cfg, DistInfo(rank=rank, world_size=2), with_train=False, objects="given")
+        assert data.objects == "given" and data.root == str(tmp_path / "data")
+    assert calls == [("enter", 0), ("render", True), ("exit", 0), ("enter", 1), ("render", False), ("exit", 1)]

@@ -5,16 +5,17 @@ environment (``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``, ``MASTER_ADDR``/``MASTER_
 distributed mode, with NCCL when each process has a GPU and Gloo on CPU. Only rank 0 logs and
 writes checkpoints; losses and evaluation results are reduced across ranks.
 
-Waits that can outlast the process group's timeout (NCCL's default is 10 minutes), such as the
-other ranks waiting while rank 0 renders a synthetic dataset, go through a second, Gloo group
-with a timeout of their own (:data:`LONG_WAIT_TIMEOUT`, ``barrier(info, long_wait=True)``).
+Work that rank 0 does first while the others wait, which can outlast the process group's timeout
+(NCCL's default is 10 minutes), such as rendering a synthetic dataset, runs in
+:func:`main_process_first`, whose wait has a timeout of its own (:data:`LONG_WAIT_TIMEOUT`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
 from datetime import timedelta
 from typing import Any
 
@@ -25,6 +26,7 @@ from torch import nn
 __all__ = [
     "DistInfo",
     "LONG_WAIT_TIMEOUT",
+    "main_process_first",
     "setup_distributed",
     "cleanup_distributed",
     "resolve_device",
@@ -47,8 +49,6 @@ class DistInfo:
     local_rank: int = 0
     device: torch.device = torch.device("cpu")
     backend: str | None = None
-    #: The Gloo group of ``barrier(info, long_wait=True)`` (``None``: the default group's barrier).
-    wait_group: Any = field(default=None, compare=False, repr=False)
 
     @property
     def is_main(self) -> bool:
@@ -80,19 +80,18 @@ def resolve_device(name: str = "auto", local_rank: int = 0) -> torch.device:
     return device
 
 
-#: How long ``barrier(info, long_wait=True)`` waits for the slowest rank: a day, for a rank 0
+#: How long the other ranks wait for rank 0 in :func:`main_process_first`: a day, for a rank 0
 #: rendering a large synthetic dataset. A rank that fails ends the others sooner: torchrun stops
 #: every process of the job when one exits with an error.
 LONG_WAIT_TIMEOUT = timedelta(hours=24)
 
 
-def setup_distributed(device: str = "auto", *, long_wait_timeout: timedelta = LONG_WAIT_TIMEOUT) -> DistInfo:
+def setup_distributed(device: str = "auto") -> DistInfo:
     """Join the process group torchrun describes (if any) and pick this process's device.
 
     Without torchrun's environment this returns a single-process :class:`DistInfo` and starts
-    nothing. Under torchrun it also makes the Gloo group of ``barrier(info, long_wait=True)``,
-    with ``long_wait_timeout``; a process group the caller started already is joined as it is
-    (its backend and timeout kept).
+    nothing. A process group the caller started already is used as it is (its backend and
+    timeout kept).
     """
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -109,13 +108,11 @@ def setup_distributed(device: str = "auto", *, long_wait_timeout: timedelta = LO
     backend = "nccl" if dev.type == "cuda" else "gloo"
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
-    if not dist.is_initialized():
+    if dist.is_initialized():
+        backend = str(dist.get_backend())
+    else:
         dist.init_process_group(backend=backend, rank=rank, world_size=world_size)
-    # Every rank makes it here, together (new_group is collective), and before any long wait. A
-    # build without Gloo waits on the default group (its timeout).
-    wait_group = dist.new_group(backend="gloo", timeout=long_wait_timeout) if dist.is_gloo_available() else None
-    return DistInfo(rank=rank, world_size=world_size, local_rank=local_rank, device=dev, backend=backend,
-                    wait_group=wait_group)
+    return DistInfo(rank=rank, world_size=world_size, local_rank=local_rank, device=dev, backend=backend)
 
 
 def cleanup_distributed(info: DistInfo, *, wait: bool = True) -> None:
@@ -132,18 +129,40 @@ def cleanup_distributed(info: DistInfo, *, wait: bool = True) -> None:
         dist.destroy_process_group()
 
 
-def barrier(info: DistInfo, *, long_wait: bool = False) -> None:
-    """Wait for every rank (no-op for a single process).
-
-    With ``long_wait``, on the Gloo group :func:`setup_distributed` made, which waits up to its
-    ``long_wait_timeout`` (:data:`LONG_WAIT_TIMEOUT`) rather than the default group's timeout:
-    for a wait behind work that only one rank does (rendering, a download).
-    """
+def barrier(info: DistInfo) -> None:
+    """Wait for every rank (no-op for a single process)."""
     if info.distributed:
-        if long_wait and info.wait_group is not None:
-            dist.barrier(group=info.wait_group)
-        else:
-            dist.barrier()
+        dist.barrier()
+
+
+@contextlib.contextmanager
+def main_process_first(info: DistInfo, timeout: timedelta = LONG_WAIT_TIMEOUT) -> Iterator[None]:
+    """Run the block on rank 0 first, then on the other ranks (for a single process: just run it).
+
+    For work whose result every rank then reads, such as a dataset that rank 0 renders and the
+    others only check. The others wait on a Gloo group made for the wait, with ``timeout``
+    rather than the default group's (NCCL's is 10 minutes), and removed after it; every rank
+    must enter the block. Without Gloo in the build they wait on the default group.
+
+    Example:
+        >>> with main_process_first(DistInfo()):
+        ...     print("rendered")
+        rendered
+    """
+    if not info.distributed:
+        yield
+        return
+    # new_group is collective: every rank makes it here before rank 0 starts the work.
+    group = dist.new_group(backend="gloo", timeout=timeout) if dist.is_gloo_available() else None
+    try:
+        if not info.is_main:
+            dist.barrier(group=group)
+        yield
+        if info.is_main:
+            dist.barrier(group=group)
+    finally:
+        if group is not None:
+            dist.destroy_process_group(group)
 
 
 def reduce_mean(values: Mapping[str, torch.Tensor | float], info: DistInfo) -> dict[str, float]:

@@ -40,10 +40,10 @@ from torchvision_pose.engine.data import (
 )
 from torchvision_pose.engine.distributed import (
     DistInfo,
-    barrier,
     broadcast_buffers,
     cleanup_distributed,
     gather_objects,
+    main_process_first,
     setup_distributed,
     wrap_ddp,
 )
@@ -101,8 +101,8 @@ def build_datasets(cfg: TrainConfig, dist: DistInfo = DistInfo(), *, objects: Ob
     """The training and validation datasets a configuration asks for.
 
     A synthetic dataset is rendered by rank 0 into ``cfg.data`` (default ``OUTPUT/data``) while
-    the other ranks wait (``barrier(dist, long_wait=True)``: up to a day, not the process
-    group's timeout), then reused by later runs with the same settings.
+    the other ranks wait (``main_process_first``: up to a day, not the process group's timeout),
+    then reused by later runs with the same settings.
     """
     root = cfg.data
     if cfg.dataset == "synthetic":
@@ -111,14 +111,9 @@ def build_datasets(cfg: TrainConfig, dist: DistInfo = DistInfo(), *, objects: Ob
         splits = [(cfg.split, cfg.synthetic_images)]
         if cfg.val_split:
             splits.append((cfg.val_split, cfg.synthetic_test_images or max(4, cfg.synthetic_images // 4)))
-        gen_objects = None
-        if dist.is_main:
+        with main_process_first(dist):  # the other ranks then find it there: a quick check
             gen_objects = generate_synthetic(root, splits=splits, width=w, height=h, sampler=cfg.synthetic_sampler,
-                                             seed=cfg.seed, progress=cfg.progress)
-        barrier(dist, long_wait=True)  # rendering can take hours: longer than NCCL's 10-minute timeout
-        if gen_objects is None:
-            gen_objects = generate_synthetic(root, splits=splits, width=w, height=h, sampler=cfg.synthetic_sampler,
-                                             seed=cfg.seed, progress=False)  # already there: a quick check
+                                             seed=cfg.seed, progress=cfg.progress and dist.is_main)
         objects = objects if objects is not None else gen_objects
     assert root is not None  # validated by TrainConfig
     train_ds = None
@@ -189,7 +184,8 @@ def train(cfg: TrainConfig, *, dist: DistInfo | None = None) -> TrainResult:
     cfg.validate()
     flushed = subnormals_flushed()
     flush_subnormals_to_zero()  # see its docstring: several times faster CPU steps
-    own_group = dist is None
+    # A process group the caller started (before calling train) is the caller's to end.
+    own_group = dist is None and not torch.distributed.is_initialized()
     dist = setup_distributed(cfg.device) if dist is None else dist
     finished = False
     try:
