@@ -117,6 +117,18 @@ def test_synthetic_run_records_its_data_folder_and_a_resume_elsewhere_reads_it(t
     assert sorted(p.stat().st_mtime_ns for p in data.rglob("*") if p.is_file()) == rendered  # read, not rewritten
     assert yaml.safe_load((run_b / "config.yaml").read_text())["data"] == str(data.resolve())
 
+    # The run folder moved (its data inside it): the resume finds the data in the new folder
+    # instead of rendering it again where the folder was.
+    import shutil
+
+    moved = tmp_path / "moved"
+    shutil.move(run_a, moved)
+    with tiny.one_thread():
+        assert main(["train", "--resume", str(moved / "checkpoint.pt")]) == 0
+    assert not run_a.exists()
+    assert yaml.safe_load((moved / "config.yaml").read_text())["data"] == str((moved / "data").resolve())
+    assert sorted(p.stat().st_mtime_ns for p in (moved / "data").rglob("*") if p.is_file()) == rendered
+
 
 def test_resume_of_another_runs_checkpoint_into_a_run_folder_is_refused(tmp_path, tmp_path_factory, capsys):
     import shutil

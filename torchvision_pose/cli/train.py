@@ -90,8 +90,20 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
             if os.environ.get("RANK", "0") == "0":
                 print(f"tvpose train: continuing in {output}, the folder of {cfg.resume} (give --output for "
                       f"another)", file=sys.stderr)
+        stored = _moved_synthetic_data(stored, given="data" in flags or "data" in options)
         cfg = config_from_sources(stored, options, flags, {"output": output, "resume": cfg.resume})
     return cfg
+
+
+def _moved_synthetic_data(stored: dict, *, given: bool) -> dict:
+    """A synthetic run records the folder it rendered into, its ``OUTPUT/data`` when no ``--data``
+    was given; if that folder is gone (the run folder moved), the resume renders into, or finds
+    the data in, its new ``OUTPUT/data`` rather than recreating the old one."""
+    data, output = stored.get("data"), stored.get("output")
+    if (given or stored.get("dataset") != "synthetic" or not data or not output
+            or Path(data) != Path(output) / "data" or Path(data).exists()):
+        return stored
+    return {**stored, "data": None}
 
 
 def run(args: argparse.Namespace) -> int:
