@@ -114,6 +114,11 @@ def test_a_trace_that_fixed_the_camera_is_refused(tmp_path):
                                           r"another K\): largest differences \{'translations': 0\.02[45]"):
         export_model(_ReadsKAsNumbers(), objects, tmp_path / "m.pt", (torch.rand(3, 30, 40), K), method="trace")
     assert list(tmp_path.iterdir()) == []
+    with pytest.raises(ValueError, match=r"^example K must have shape \(3, 3\), instead got \(1, 3, 3\)$"):
+        export_model(_ReadsKAsNumbers(), objects, tmp_path / "m.pt", (torch.rand(3, 30, 40), K[None]), method="trace")
+    with pytest.raises(ValueError, match=r"^example image must have shape \(3, H, W\), instead got "
+                                         r"\(1, 3, 30, 40\)$"):
+        export_model(_ReadsKAsNumbers(), objects, tmp_path / "m.pt", (torch.rand(1, 3, 30, 40), K), method="trace")
 
 
 def test_a_run_on_real_data_not_on_disk_needs_an_example(tmp_path_factory):

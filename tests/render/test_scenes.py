@@ -205,6 +205,10 @@ class TestTabletop:
                            (K_neg, "positive focal lengths")):
             with pytest.raises(ValueError, match=f"^K must .*{message}"):
                 sample(rng, objects, K, W, H, num_objects=1)
+        # A view with negative strides (a flipped array) is read like any other array.
+        K_flipped = np.ascontiguousarray(K_small[::-1])[::-1]
+        assert K_flipped.strides[0] < 0
+        sample(rng, objects, K_flipped, W, H, num_objects=1)
         for width, height, name, value in ((0, H, "width", "0"), (W, 240.5, "height", "240.5"),
                                            (True, H, "width", "True")):
             with pytest.raises(ValueError, match=f"^{name} must be a positive int, instead got {value}$"):

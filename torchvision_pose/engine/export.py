@@ -34,6 +34,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from torchvision_pose._checks import check_intrinsics, check_shape
 from torchvision_pose.objects import ObjectSet
 
 __all__ = ["OUTPUT_NAMES", "PoseExportModule", "ExportResult", "ExportError", "export_model", "compare_outputs",
@@ -195,6 +196,8 @@ def export_model(
     if format == "onnx" and method == "script":
         raise ValueError("ONNX export traces the model; method must be 'auto' or 'trace'")
     image, K = example
+    check_shape(image, (3, "H", "W"), "example image")
+    check_intrinsics(check_shape(K, (3, 3), "example K"), "example K")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     wrapper = PoseExportModule(copy.deepcopy(model).cpu().eval()).eval()

@@ -305,8 +305,8 @@ class Renderer:
     def _check_scene(self, scene: Scene) -> None:
         # The backends read K differently (GL only fx, s, cx, fy, cy; the ray caster inverts all of
         # it) and zip the per-object arrays: a K or arrays that disagree would draw two images.
-        check_intrinsics(check_shape(torch.from_numpy(np.asarray(scene.K, dtype=np.float64)), (3, 3), "scene.K"),
-                         "scene.K")
+        K = torch.from_numpy(np.ascontiguousarray(scene.K, dtype=np.float64))
+        check_intrinsics(check_shape(K, (3, 3), "scene.K"), "scene.K")
         n = len(scene.object_indices)
         for name, value, shape in (("R_m2c", scene.R_m2c, (n, 3, 3)), ("t_m2c", scene.t_m2c, (n, 3)),
                                    ("background", scene.background, (scene.height, scene.width, 3))):

@@ -288,7 +288,7 @@ def _check_camera(K: np.ndarray, width: int, height: int) -> np.ndarray:
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3):
         raise ValueError(f"K must have shape (3, 3), instead got {K.shape}")
-    check_intrinsics(torch.from_numpy(K), "K")
+    check_intrinsics(torch.from_numpy(np.ascontiguousarray(K)), "K")
     check_positive_int(width, "width")
     check_positive_int(height, "height")
     return K
