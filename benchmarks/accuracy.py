@@ -963,8 +963,11 @@ def target_checks(table: dict[str, dict[str, Any]]) -> list[str]:
 
 
 def _code_state(output: Path, work: Path | None = None) -> dict[str, Any]:
-    """HEAD and whether the code differs from it; the results and work folders do not count."""
-    folders = (output, ROOT / "benchmarks" / "work", *((work,) if work is not None else ()))
+    """HEAD and whether the code differs from it; the results folders (this invocation's output
+    and ``benchmarks/results``, where another invocation's reports may wait to be committed) and
+    the work folders do not count."""
+    folders = (output, ROOT / "benchmarks" / "results", ROOT / "benchmarks" / "work",
+               *((work,) if work is not None else ()))
     excluded = [p.resolve().relative_to(ROOT) for p in folders if p.resolve().is_relative_to(ROOT)]
     return _git(exclude=[f":(exclude){p}" for p in excluded])
 
