@@ -235,15 +235,6 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
 
     _say(dist, f"tvpose train: {dist.world_size} process(es) on {dist.device}"
                + (f" ({dist.backend})" if dist.backend else "") + "\n" + config_to_yaml(cfg).rstrip())
-    # What config.yaml and the checkpoints record is the run, not how this invocation reached it:
-    # without `resume`, `tvpose train --config OUTPUT/config.yaml` repeats the run, resumed or not;
-    # with absolute paths, `tvpose eval` and `export` find its data, and the YAML file its --init,
-    # from any working directory.
-    # A synthetic run records the folder it rendered into, so that its resume into another
-    # --output, or a repeat from its config.yaml, reads those images rather than rendering them again.
-    data_root = cfg.data or (str(output / "data") if cfg.dataset == "synthetic" else None)
-    recorded = cfg.replace(resume=None, data=_absolute(data_root), output=_absolute(cfg.output),
-                           init=_absolute(cfg.init))
     if dist.is_main:
         output.mkdir(parents=True, exist_ok=True)
         for tmp in ckpt_io.remove_stale_temporaries(output / CHECKPOINT_NAME):
@@ -253,6 +244,14 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
 
     data = build_datasets(cfg, dist)
     objects = data.objects
+    # What config.yaml and the checkpoints record is the run, not how this invocation reached it:
+    # without `resume`, `tvpose train --config OUTPUT/config.yaml` repeats the run, resumed or not;
+    # with absolute paths, `tvpose eval` and `export` find its data, and the YAML file its --init,
+    # from any working directory. The data is the folder the datasets were read from (a synthetic
+    # run's OUTPUT/data without --data), so that a resume into another --output reads those images
+    # rather than rendering them again.
+    recorded = cfg.replace(resume=None, data=_absolute(data.root), output=_absolute(cfg.output),
+                           init=_absolute(cfg.init))
     held = resume.get("train_images") if resume is not None else None
     if held is not None and data.train is not None and len(data.train) != held:  # type: ignore[arg-type]
         # --data may move (another mount), not change: other images mean another data order.
