@@ -212,8 +212,8 @@ def export_model(
         methods = ["script", "trace"] if method == "auto" else [method]
         for i, m in enumerate(methods):
             try:
-                result = _torchscript_attempt(wrapper, (image, K), (expected, expected_second), objects, m, tmp,
-                                              atol)
+                result = _torchscript_attempt(wrapper, (image, K), second, (expected, expected_second), objects, m,
+                                              tmp, atol)
                 break
             except ExportError as e:
                 tmp.unlink(missing_ok=True)
@@ -274,7 +274,7 @@ def _check(result: ExportResult, expected: tuple[Tensor, ...], actual: tuple[Ten
                           f"{what}: largest differences {bad} (tolerance {atol})")
 
 
-def _torchscript_attempt(wrapper: PoseExportModule, example: tuple[Tensor, Tensor],
+def _torchscript_attempt(wrapper: PoseExportModule, example: tuple[Tensor, Tensor], second: tuple[Tensor, Tensor],
                          expected: tuple[tuple[Tensor, ...], tuple[Tensor, ...]], objects: ObjectSet, method: str,
                          tmp: Path, atol: float) -> ExportResult:
     image, K = example
@@ -288,7 +288,7 @@ def _torchscript_attempt(wrapper: PoseExportModule, example: tuple[Tensor, Tenso
                 traced = torch.jit.trace(wrapper, example, check_trace=False)
                 exported = torch.jit.script(_FixedSize(traced, int(image.shape[-2]), int(image.shape[-1])))
             actual = exported(image, K)
-            actual_second = exported(*_second_input(example))
+            actual_second = exported(*second)
     except Exception as e:
         raise ExportError(f"{name}: {_first_line(e)}") from e
     result = ExportResult(path=tmp, format="torchscript", method=method, num_detections=int(expected[0][0].shape[0]))
