@@ -32,11 +32,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 import trimesh
 
-from torchvision_pose._checks import check_intrinsics, check_shape
-from torchvision_pose.render.scenes import Scene
+from torchvision_pose.render.scenes import Scene, _check_K
 
 __all__ = [
     "RenderMesh",
@@ -305,8 +303,7 @@ class Renderer:
     def _check_scene(self, scene: Scene) -> None:
         # The backends read K differently (GL only fx, s, cx, fy, cy; the ray caster inverts all of
         # it) and zip the per-object arrays: a K or arrays that disagree would draw two images.
-        K = torch.from_numpy(np.ascontiguousarray(scene.K, dtype=np.float64))
-        check_intrinsics(check_shape(K, (3, 3), "scene.K"), "scene.K")
+        _check_K(scene.K, "scene.K")
         n = len(scene.object_indices)
         for name, value, shape in (("R_m2c", scene.R_m2c, (n, 3, 3)), ("t_m2c", scene.t_m2c, (n, 3)),
                                    ("background", scene.background, (scene.height, scene.width, 3))):

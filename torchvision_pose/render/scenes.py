@@ -33,7 +33,7 @@ import numpy as np
 import torch
 import trimesh
 
-from torchvision_pose._checks import check_intrinsics, check_positive_int
+from torchvision_pose._checks import check_intrinsics, check_positive_int, check_shape
 from torchvision_pose.render.backgrounds import ImageFolder, procedural_texture
 
 __all__ = [
@@ -282,13 +282,17 @@ class SceneObject:
 # ------------------------------------------------------------------------------------ samplers
 
 
-def _check_camera(K: np.ndarray, width: int, height: int) -> np.ndarray:
-    # The same tests as the renderer's (``check_intrinsics``: finite, last row [0, 0, 1], upper
-    # triangular, positive focal lengths), so that a scene sampled here is one the renderer draws.
+def _check_K(K: np.ndarray, name: str) -> np.ndarray:
+    """``K`` as a float64 ``(3, 3)`` array, checked by ``check_intrinsics`` (finite, last row
+    [0, 0, 1], upper triangular, positive focal lengths): the samplers' and the renderers' test."""
     K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3):
-        raise ValueError(f"K must have shape (3, 3), instead got {K.shape}")
-    check_intrinsics(torch.from_numpy(np.ascontiguousarray(K)), "K")
+    check_intrinsics(check_shape(torch.from_numpy(K.copy()), (3, 3), name), name)  # a copy: any strides
+    return K
+
+
+def _check_camera(K: np.ndarray, width: int, height: int) -> np.ndarray:
+    # The renderer's test of K, so that a scene sampled here is one the renderer draws.
+    K = _check_K(K, "K")
     check_positive_int(width, "width")
     check_positive_int(height, "height")
     return K
