@@ -113,8 +113,8 @@ def cache_pose_features(model: nn.Module, dataset: Any, *, copies: int = 1, seed
             items so far plus the largest one's size for each item still to come, and a larger one
             raises :class:`~torchvision_pose.engine.errors.FeatureCacheTooLargeError` (a
             ``MemoryError``) before the rest is computed. Default: the host memory available now
-            (``MemAvailable``),
-            shared by the node's processes (torchrun's ``LOCAL_WORLD_SIZE``); none where unknown.
+            (``MemAvailable``), shared by the node's processes (torchrun's ``LOCAL_WORLD_SIZE``);
+            none where unknown.
 
     Returns:
         the :class:`FeatureCache`.
